@@ -22,8 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 from netem.scheduler import lower_timer_slack  # noqa: E402
 from services.run import System, read_rows, realtime_summary  # noqa: E402
-from wiremote.clock import ClockSpec  # noqa: E402
-from wiremote.config import resolve  # noqa: E402
+from wiremote.config.schema import resolve  # noqa: E402
+from wiremote.nodes.clock import ClockSpec  # noqa: E402
 
 DURATION_S = 20.0
 OVERRIDES = [

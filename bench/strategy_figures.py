@@ -3,9 +3,9 @@
 import numpy as np
 
 from netem import LinkModel, parse_profile
-from wiremote.plots import period_delay_figure
-from wiremote.strategies import make_strategy
-from wiremote.strategy_loop import drive
+from wiremote.analysis.plots import period_delay_figure
+from wiremote.nodes.strategies import make_strategy
+from wiremote.sim.strategy_loop import drive
 
 
 def link(p):

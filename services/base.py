@@ -1,6 +1,6 @@
 """What the three services share: the clock, the UDP endpoint, the timer, the run logs.
 
-A service is a thin shell around one sans-IO node (wiremote.nodes), in the
+A service is a thin shell around one sans-IO node (wiremote.nodes.node), in the
 manner of aioquic's asyncio protocol around its QuicConnection: it feeds the
 node datagrams with their arrival time and timer firings, and moves the node's
 outputs to the socket and the log. It makes no decision of its own.
@@ -36,11 +36,12 @@ from collections import Counter
 from pathlib import Path
 
 from netem.proxy import Address, RateLimitedLog
-from wiremote import events as ev
-from wiremote.clock import ClockSpec
-from wiremote.config import Config
-from wiremote.protocol import Codec, KeyMissing, ProtocolError, load_key
-from wiremote.runlog import CsvLog
+from wiremote.config.schema import Config
+from wiremote.nodes import events as ev
+from wiremote.nodes.clock import ClockSpec
+from wiremote.runs.writer import CsvLog
+from wiremote.wire.codec import Codec, ProtocolError
+from wiremote.wire.keys import KeyMissing, load_key
 
 log = logging.getLogger("wiremote.services")
 

@@ -19,10 +19,10 @@ import time
 
 from netem.proxy import Address
 from services.base import Service, add_service_options, address, bind_udp, serve_main
-from wiremote import build
-from wiremote.config import Config
-from wiremote.kinematics import Pose, step_pose
-from wiremote.protocol import Codec
+from wiremote.config import build
+from wiremote.config.schema import Config
+from wiremote.model.kinematics import Pose, step_pose
+from wiremote.wire.codec import Codec
 
 # magic, world time (ns, robot host monotonic), x, y, θ, actual left/right speed (mm/s)
 TRUTH = struct.Struct("<4sq5d")

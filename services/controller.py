@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 
 from services.base import Service, add_service_options, serve_main
-from wiremote import build
-from wiremote.config import Config
+from wiremote.config import build
+from wiremote.config.schema import Config
 
 
 class ControllerService(Service):

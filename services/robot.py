@@ -35,9 +35,9 @@ from netem.proxy import Address
 from netem.scheduler import lower_timer_slack
 from services.base import Service, add_service_options, address, is_ip, resolve_udp, serve_main
 from services.camera import pack_truth
-from wiremote import build
-from wiremote import events as ev
-from wiremote.config import Config
+from wiremote.config import build
+from wiremote.config.schema import Config
+from wiremote.nodes import events as ev
 
 TRUTH_COLUMNS = (
     "t_ns",  # true time (host monotonic)

@@ -34,12 +34,12 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
-from wiremote import build
-from wiremote import events as ev
-from wiremote import metrics as m
-from wiremote.config import Config
-from wiremote.pipeline import Placement
-from wiremote.sim import LINK_OF
+from wiremote.analysis import metrics as m
+from wiremote.config import build
+from wiremote.config.schema import Config
+from wiremote.nodes import events as ev
+from wiremote.nodes.pipeline import Placement
+from wiremote.sim.simulator import LINK_OF
 
 NODES = ("robot", "controller", "camera")
 READY_TIMEOUT_S = 30.0
@@ -308,7 +308,7 @@ def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s:
 
 def run(config: Config, out: str | None, as_json: bool) -> int:
     """The `wiremote run` command: start, wait --duration (or a signal), stop, report."""
-    from wiremote.report import format_table
+    from wiremote.analysis.summary import format_table
 
     directory = Path(out) if out else default_out_dir(config)
     key = os.environ.get("WIREMOTE_KEY")

@@ -56,10 +56,10 @@ from pathlib import Path
 import numpy as np
 
 from services.run import NODES, System, default_out_dir, free_ports, read_rows
-from wiremote import build
-from wiremote import metrics as m
-from wiremote.config import Config
-from wiremote.sim import LINK_OF
+from wiremote.analysis import metrics as m
+from wiremote.config import build
+from wiremote.config.schema import Config
+from wiremote.sim.simulator import LINK_OF
 
 RECOVERY_HOLD_S = 1.0
 MIN_THRESHOLD_MM = 10.0
@@ -470,7 +470,7 @@ def register(subparsers, add_run_options) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from wiremote.cli import load_config
+    from wiremote.cli.main import load_config
 
     config = load_config(args)
     try:

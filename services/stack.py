@@ -32,8 +32,8 @@ from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, ProxyConfig, UdpProxy
 from services.base import address, resolve_udp
 from services.run import NODES, read_rows, realtime_summary
-from wiremote import build
-from wiremote.config import Config
+from wiremote.config import build
+from wiremote.config.schema import Config
 
 LINKS = {"camera_controller": "controller_camera", "controller_robot": "robot_controller"}
 LINK_SEED = {"camera_controller": 1, "controller_robot": 2}  # as `wiremote run`: seed·2 + this
@@ -136,7 +136,7 @@ def wait_for_nodes(out: Path, since: float, timeout_s: float) -> list[str]:
 
 
 def collect_main(args: argparse.Namespace, config: Config) -> int:
-    from wiremote.report import format_table
+    from wiremote.analysis.summary import format_table
 
     out = Path(args.run_dir)
     started = time.time() - args.since_s
@@ -205,7 +205,7 @@ def register(subparsers, add_run_options) -> None:
 
 def _with_config(main):
     def command(args: argparse.Namespace) -> int:
-        from wiremote.cli import load_config
+        from wiremote.cli.main import load_config
 
         return main(args, load_config(args))
 

@@ -1,8 +1,8 @@
 import pytest
 
-from wiremote.config import resolve
-from wiremote.report import sim_summary
-from wiremote.sim import simulate
+from wiremote.analysis.summary import sim_summary
+from wiremote.config.schema import resolve
+from wiremote.sim.simulator import simulate
 
 IDEAL = [
     "links.camera_controller=delay 0ms",

@@ -8,7 +8,7 @@ import tomllib
 
 import pytest
 
-from wiremote.cli import main
+from wiremote.cli.main import main
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
 

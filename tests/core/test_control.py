@@ -5,9 +5,9 @@ import math
 import pytest
 
 from tests.core.conftest import IDEAL
-from wiremote.control import ControlGains, ControlLaw
-from wiremote.kinematics import Pose, RobotParams, integrate
-from wiremote.trajectory import TargetSelector, circle
+from wiremote.model.control import ControlGains, ControlLaw
+from wiremote.model.kinematics import Pose, RobotParams, integrate
+from wiremote.model.trajectory import TargetSelector, circle
 
 LAW = ControlLaw(RobotParams(), ControlGains())
 

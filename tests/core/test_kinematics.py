@@ -3,7 +3,7 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
-from wiremote.kinematics import Pose, RobotParams, integrate, step_pose, wrap_angle
+from wiremote.model.kinematics import Pose, RobotParams, integrate, step_pose, wrap_angle
 
 W = 14.0
 
@@ -62,8 +62,8 @@ def test_wrap_angle_is_in_range_and_equivalent(angle):
 
 def test_prediction_matches_the_kinematic_model_step_by_step():
     """predict_pose inlines integrate(); both must equal the robot's tick-by-tick steps."""
-    from wiremote.pipeline import predict_pose
-    from wiremote.slip import PRIOR_SLIP, BinnedErrorModel, apply_error
+    from wiremote.model.slip import PRIOR_SLIP, BinnedErrorModel, apply_error
+    from wiremote.nodes.pipeline import predict_pose
 
     model = BinnedErrorModel(PRIOR_SLIP)
     segments = [(0.01, 300.0, 320.0), (0.025, 450.0, 100.0), (0.01, -200.0, 200.0), (0.003, 0.0, 0.0)]
@@ -80,8 +80,8 @@ def test_prediction_matches_the_kinematic_model_step_by_step():
 
 
 def test_incremental_prediction_equals_prediction_from_scratch():
-    from wiremote.pipeline import CommandHistory, Predictor, predict_pose
-    from wiremote.slip import PRIOR_SLIP, BinnedErrorModel
+    from wiremote.model.slip import PRIOR_SLIP, BinnedErrorModel
+    from wiremote.nodes.pipeline import CommandHistory, Predictor, predict_pose
 
     robot = RobotParams()
     model = BinnedErrorModel(PRIOR_SLIP)

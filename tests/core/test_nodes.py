@@ -1,9 +1,9 @@
 """The sans-IO nodes driven by hand: ordering, restarts of a peer, hostile fields."""
 
-from wiremote import events as ev
-from wiremote.build import robot_node
-from wiremote.config import resolve
-from wiremote.messages import AppliedCommand, RobotStatus, WheelCommand
+from wiremote.config.build import robot_node
+from wiremote.config.schema import resolve
+from wiremote.nodes import events as ev
+from wiremote.nodes.messages import AppliedCommand, RobotStatus, WheelCommand
 
 
 def robot(start_ns=0):
@@ -43,7 +43,7 @@ def test_a_restarted_controller_is_obeyed_again():
 
 
 def test_a_status_with_mismatched_echo_lists_is_not_fatal():
-    from wiremote.build import controller_node
+    from wiremote.config.build import controller_node
 
     c = controller_node(resolve(), 0)
     c.peer_clocks["robot"].add_sample(0, 10, 10, 20)

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from wiremote.cli import main
-from wiremote.reporting import RUN_FIGURES, load
+from wiremote.analysis.report import RUN_FIGURES, load
+from wiremote.cli.main import main
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

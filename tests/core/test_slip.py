@@ -5,10 +5,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from wiremote.kinematics import Pose, RobotParams
-from wiremote.pipeline import CommandHistory, SlipLearner
-from wiremote.slip import PRIOR_SLIP, WORLD_SLIP, BinnedErrorModel, SlipTable, WorldSlip, apply_error
-from wiremote.world import World
+from wiremote.model.kinematics import Pose, RobotParams
+from wiremote.model.slip import PRIOR_SLIP, WORLD_SLIP, BinnedErrorModel, SlipTable, WorldSlip, apply_error
+from wiremote.model.world import World
+from wiremote.nodes.pipeline import CommandHistory, SlipLearner
 
 
 def test_slip_never_reverses_and_zero_stays_zero():

@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 
 from netem import LinkModel, parse_profile
-from wiremote import metrics as m
-from wiremote.config import resolve
-from wiremote.report import sim_summary
-from wiremote.sim import simulate
-from wiremote.strategies import AcpParams, AgeControl, FixedPeriod, make_strategy
-from wiremote.strategy_loop import drive
+from wiremote.analysis import metrics as m
+from wiremote.analysis.summary import sim_summary
+from wiremote.config.schema import resolve
+from wiremote.nodes.strategies import AcpParams, AgeControl, FixedPeriod, make_strategy
+from wiremote.sim.simulator import simulate
+from wiremote.sim.strategy_loop import drive
 
 
 def dm1_delay_ms(period_ms: float, service_ms: float) -> float:
@@ -214,7 +214,7 @@ def test_following_a_step_change_of_the_service_rate(name):
 
 
 def _cut(record, a_ms: float, b_ms: float):
-    from wiremote.sim import LinkRecord
+    from wiremote.sim.simulator import LinkRecord
 
     sent = np.asarray(record.sent_ns)
     sel = (sent < b_ms * 1e6) & (sent >= 0)  # keep the history: settle_time_s starts after a_ms itself
@@ -278,7 +278,7 @@ def test_in_the_simulator(name):
     assert s["strategy"] == name and s["mean_age_ms"] > 0 and s["mean_peak_age_ms"] > 0
     stream = result.links["controller_robot"]
     stage = np.isin(stream.kind, list(m.STAGE_NAMES))  # clock-sync requests share the link
-    from wiremote.sim import LinkRecord
+    from wiremote.sim.simulator import LinkRecord
 
     record = LinkRecord(sent_ns=list(np.asarray(stream.sent_ns)[stage]))
     record.released_ns = list(np.asarray(stream.released_ns)[stage])

@@ -5,9 +5,9 @@ import json
 
 import pytest
 
-from wiremote import sweep
-from wiremote.cli import main
-from wiremote.sweep import flatten_summary, parse_grid, run_seed, run_sweep
+from wiremote.analysis import sweep
+from wiremote.analysis.sweep import flatten_summary, parse_grid, run_seed, run_sweep
+from wiremote.cli.main import main
 
 DURATION_S = 4.0
 BASE = ["warmup_s=1"]

@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from wiremote.kinematics import Pose
-from wiremote.trajectory import TargetSelector, circle, figure_eight, line, polyline, waypoints_from_csv
+from wiremote.model.kinematics import Pose
+from wiremote.model.trajectory import TargetSelector, circle, figure_eight, line, polyline, waypoints_from_csv
 
 PATHS = {
     "line": line(500.0),

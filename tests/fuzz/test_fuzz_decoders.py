@@ -1,6 +1,6 @@
 """Fuzzing the two parsers that take outside input: they only ever raise their own error type.
 
-- `wiremote.protocol`: every datagram a node receives. The decoder's contract is ProtocolError
+- `wiremote.wire.codec`: every datagram a node receives. The decoder's contract is ProtocolError
   (a ValueError with a reason) for anything it does not accept, never another exception.
   Inputs: random bytes; random msgpack bodies given straight to the decoder behind the MAC
   check (what a peer holding the key could send), so the structural checks are reached;
@@ -19,8 +19,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from netem.profile import ProfileError, parse_profile
-from wiremote.messages import Observation, WheelCommand
-from wiremote.protocol import Codec, ProtocolError, decode_body
+from wiremote.nodes.messages import Observation, WheelCommand
+from wiremote.wire.codec import Codec, ProtocolError, decode_body
 
 KEY = b"k" * 32
 FUZZ = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -1,7 +1,7 @@
 import pytest
 
 from services.run import System, realtime_summary
-from wiremote.config import resolve
+from wiremote.config.schema import resolve
 
 
 @pytest.fixture

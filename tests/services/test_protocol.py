@@ -11,9 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from wiremote import protocol as p
-from wiremote.clock import PeerClock
-from wiremote.messages import AppliedCommand, RobotStatus, SyncRequest, WheelCommand
+from wiremote.nodes.clock import PeerClock
+from wiremote.nodes.messages import AppliedCommand, RobotStatus, SyncRequest, WheelCommand
+from wiremote.wire import codec as p
+from wiremote.wire import keys
 
 KEY = b"k" * 32
 
@@ -216,14 +217,14 @@ def test_random_signed_msgpack_raises_only_protocol_error(obj):
 def test_load_key(tmp_path):
     f = tmp_path / "key"
     f.write_text("0123456789abcdef0123\n")
-    assert p.load_key(str(f), {}, False) == b"0123456789abcdef0123"
-    assert p.load_key(None, {"WIREMOTE_KEY_FILE": str(f)}, False) == b"0123456789abcdef0123"
-    assert p.load_key(None, {"WIREMOTE_KEY": "x" * 20}, False) == b"x" * 20
-    assert p.load_key(None, {}, True) == p.INSECURE_KEY
-    with pytest.raises(p.KeyMissing, match="--insecure"):
-        p.load_key(None, {}, False)
-    with pytest.raises(p.KeyMissing, match="too short"):
-        p.load_key(None, {"WIREMOTE_KEY": "short"}, False)
+    assert keys.load_key(str(f), {}, False) == b"0123456789abcdef0123"
+    assert keys.load_key(None, {"WIREMOTE_KEY_FILE": str(f)}, False) == b"0123456789abcdef0123"
+    assert keys.load_key(None, {"WIREMOTE_KEY": "x" * 20}, False) == b"x" * 20
+    assert keys.load_key(None, {}, True) == p.INSECURE_KEY
+    with pytest.raises(keys.KeyMissing, match="--insecure"):
+        keys.load_key(None, {}, False)
+    with pytest.raises(keys.KeyMissing, match="too short"):
+        keys.load_key(None, {"WIREMOTE_KEY": "short"}, False)
 
 
 def test_a_newer_epoch_marks_the_peer_restarted():

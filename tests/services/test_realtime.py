@@ -23,12 +23,12 @@ import numpy as np
 import pytest
 
 from services.run import read_rows
-from wiremote import protocol as p
-from wiremote.clock import ClockSpec
-from wiremote.config import resolve
-from wiremote.messages import SyncReply, SyncRequest
-from wiremote.report import sim_summary
-from wiremote.sim import simulate
+from wiremote.analysis.summary import sim_summary
+from wiremote.config.schema import resolve
+from wiremote.nodes.clock import ClockSpec
+from wiremote.nodes.messages import SyncReply, SyncRequest
+from wiremote.sim.simulator import simulate
+from wiremote.wire import codec as p
 
 pytestmark = pytest.mark.realtime
 

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from tests.core.test_report import assert_png
-from wiremote.cli import main
-from wiremote.reporting import RUN_FIGURES
+from wiremote.analysis.report import RUN_FIGURES
+from wiremote.cli.main import main
 
 pytestmark = pytest.mark.realtime
 

@@ -1,6 +1,6 @@
 """The wire format: versioned msgpack, HMAC-SHA256, anti-replay, staleness.
 
-Pure: no sockets, no clocks (the receive time comes in as an argument).
+Pure: no sockets, no clocks, no files (the receive time and the key come in as arguments).
 
 A datagram is
 
@@ -51,7 +51,7 @@ from collections.abc import Callable, Mapping
 
 import msgpack
 
-from wiremote.messages import (
+from wiremote.nodes.messages import (
     AppliedCommand,
     ModelledPose,
     Observation,
@@ -377,32 +377,3 @@ class Codec:
             if new_process:
                 self.restarted.append(sender)
         return sender, message
-
-
-def load_key(key_file: str | None, environ: Mapping[str, str], insecure: bool) -> bytes:
-    """The shared key: --key-file, else $WIREMOTE_KEY_FILE, else $WIREMOTE_KEY; raises KeyMissing."""
-    path = key_file or environ.get("WIREMOTE_KEY_FILE")
-    if path:
-        try:
-            with open(path, "rb") as f:
-                key = f.read().strip()
-        except OSError as e:
-            raise KeyMissing(f"cannot read key file {path}: {e.strerror}") from None
-    elif environ.get("WIREMOTE_KEY"):
-        key = environ["WIREMOTE_KEY"].strip().encode()
-    elif insecure:
-        return INSECURE_KEY
-    else:
-        raise KeyMissing(
-            "no key: give --key-file FILE, or set WIREMOTE_KEY_FILE or WIREMOTE_KEY "
-            "(the same secret on every node), or pass --insecure to run unauthenticated"
-        )
-    if len(key) < MIN_KEY_BYTES:
-        raise KeyMissing(
-            f"key too short ({len(key)} bytes); use at least {MIN_KEY_BYTES}, e.g. 32 random hex bytes"
-        )
-    return key
-
-
-class KeyMissing(Exception):
-    """A service cannot start: no usable key (and not --insecure)."""

@@ -6,8 +6,8 @@ The robot service hosts one of these in real time; the simulator in virtual time
 
 from __future__ import annotations
 
-from wiremote.kinematics import Pose, RobotParams, step_pose
-from wiremote.slip import WorldSlip
+from wiremote.model.kinematics import Pose, RobotParams, step_pose
+from wiremote.model.slip import WorldSlip
 
 
 class World:

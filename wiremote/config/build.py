@@ -11,24 +11,19 @@ import math
 import numpy as np
 
 from netem import LinkModel, parse_profile
-from wiremote.clock import ClockSpec
-from wiremote.config import LINKS, Config
-from wiremote.control import ControlGains
-from wiremote.kinematics import RobotParams
-from wiremote.nodes import (
-    CameraNode,
-    CameraParams,
-    ControllerNode,
-    DelayPredictor,
-    LearnerParams,
-    RobotNode,
-    SyncParams,
-)
-from wiremote.pipeline import Placement
-from wiremote.slip import SlipTable, WorldSlip
-from wiremote.strategies import make_strategy
-from wiremote.trajectory import ReferencePath, TrajectorySpec
-from wiremote.world import World
+from wiremote.config.schema import LINKS, Config
+from wiremote.model.control import ControlGains
+from wiremote.model.kinematics import RobotParams
+from wiremote.model.slip import SlipTable, WorldSlip
+from wiremote.model.trajectory import ReferencePath, TrajectorySpec
+from wiremote.model.world import World
+from wiremote.nodes.camera import CameraNode
+from wiremote.nodes.clock import ClockSpec
+from wiremote.nodes.controller import ControllerNode
+from wiremote.nodes.node import CameraParams, DelayPredictor, LearnerParams, SyncParams
+from wiremote.nodes.pipeline import Placement
+from wiremote.nodes.robot import RobotNode
+from wiremote.nodes.strategies import make_strategy
 
 # Independent random streams per purpose, all from the run's seed.
 STREAMS = (

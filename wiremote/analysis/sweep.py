@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from wiremote.config import ConfigError, _toml_value, parse_override, resolve
+from wiremote.config.schema import ConfigError, _toml_value, parse_override, resolve
 
 RESULTS = "results.csv"
 META = "sweep.json"
@@ -143,8 +143,8 @@ class RunSpec:
 
 def run_one(spec: RunSpec) -> dict:
     """Simulate one run and return its `--json` object (the same as `wiremote sim --json`)."""
-    from wiremote.report import sim_summary
-    from wiremote.sim import simulate
+    from wiremote.analysis.summary import sim_summary
+    from wiremote.sim.simulator import simulate
 
     return sim_summary(simulate(spec.config(), keep_events=True, wall_clock=time.perf_counter))
 

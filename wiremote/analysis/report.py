@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from wiremote import build
-from wiremote import events as ev
-from wiremote import metrics as m
-from wiremote.config import Config, resolve
+from wiremote.analysis import metrics as m
+from wiremote.config import build
+from wiremote.config.schema import Config, resolve
+from wiremote.nodes import events as ev
 
 NODES = ("camera", "controller", "robot")
 # Which link a datagram from node A to node B crosses (as wiremote.sim.LINK_OF; repeated to keep
@@ -252,7 +252,7 @@ def _recompute(directory: Path, config: Config, mode: str, truth, links, origins
         node: [ev.Rejected(int(r[0]), r[1], r[2]) for r in read_rows(directory / f"{node}.Rejected.csv")[1]]
         for node in NODES
     }
-    from wiremote.pipeline import Placement
+    from wiremote.nodes.pipeline import Placement
 
     placement = Placement.parse(config["placement.architecture"])
     return {
@@ -300,7 +300,7 @@ RUN_FIGURES = ("path.png", "deviation.png", "link_delay.png", "wheels.png")
 
 def make_figures(runs: list[RunData], out: Path | None = None) -> list[Path]:
     """Each run's figures in its directory; with several runs, the overlays in `out` (or the first dir)."""
-    from wiremote import figures as fg
+    from wiremote.analysis import figures as fg
 
     written = []
     for run in runs:
@@ -320,7 +320,7 @@ def make_figures(runs: list[RunData], out: Path | None = None) -> list[Path]:
 def sweep_figures(
     sweep: SweepData, metrics: list[str], out: Path | None = None, x_keys: list[str] | None = None
 ) -> list[Path]:
-    from wiremote import figures as fg
+    from wiremote.analysis import figures as fg
 
     target = Path(out) if out else sweep.directory
     written = []
@@ -338,7 +338,7 @@ def sweep_figures(
 
 
 def sweep_cells(sweep: SweepData, metrics: list[str]) -> list[dict]:
-    from wiremote.sweep import cell_summaries
+    from wiremote.analysis.sweep import cell_summaries
 
     grids = []
     for k in sweep.grid_keys:
@@ -383,8 +383,8 @@ def register(subparsers, add_run_options) -> None:
 def cmd_report(args) -> int:
     import sys
 
-    from wiremote.report import format_table
-    from wiremote.sweep import format_cells
+    from wiremote.analysis.summary import format_table
+    from wiremote.analysis.sweep import format_cells
 
     overrides = list(args.overrides)
     if args.seed is not None:

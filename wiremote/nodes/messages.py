@@ -3,7 +3,7 @@
 Every message carries `seq` (per sender and stream) and `sent_ns`, the
 sender's clock at sending, integer nanoseconds. A stream is the message's type.
 Times inside a message are in its sender's clock unless a field says otherwise;
-the receiver converts them into its own at the boundary (wiremote.clock).
+the receiver converts them into its own at the boundary (wiremote.nodes.clock).
 
 The six stage payloads are what crosses the wireless link at each placement cut:
 the controller runs steps 1..k and sends what step k produced.

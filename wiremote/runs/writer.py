@@ -13,7 +13,7 @@ from pathlib import Path
 
 import tomli_w
 
-from wiremote.sim import SimResult
+from wiremote.sim.simulator import SimResult
 
 
 class CsvLog:

@@ -1,6 +1,6 @@
 """The report's figures: matplotlib with the Agg backend (no display), PNG files.
 
-Each function takes loaded data (wiremote.reporting) and a file name, and returns the path written.
+Each function takes loaded data (wiremote.analysis.report) and a file name, and returns the path written.
 """
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from wiremote import build
-from wiremote.reporting import RunData, SweepData, deviation_of
+from wiremote.analysis.report import RunData, SweepData, deviation_of
+from wiremote.config import build
 
 DPI = 110
 LINK_ORDER = ("controller_robot", "robot_controller", "camera_controller", "controller_camera")
@@ -186,7 +186,7 @@ def sweep_figure(
     sweep: SweepData, path: Path, metric: str = "deviation_mm.rms", x_key: str | None = None
 ) -> Path:
     """The metric's mean against the swept value, per architecture (and other grid keys), 95% CI band."""
-    from wiremote.sweep import mean_ci95
+    from wiremote.analysis.sweep import mean_ci95
 
     plt = _plt()
     keys = sweep.grid_keys

@@ -13,8 +13,8 @@ import heapq
 from collections.abc import Sequence
 
 from netem import LinkModel, Profile
-from wiremote.sim import LinkRecord
-from wiremote.strategies import SendStrategy
+from wiremote.nodes.strategies import SendStrategy
+from wiremote.sim.simulator import LinkRecord
 
 
 def drive(

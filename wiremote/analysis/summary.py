@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from wiremote import build
-from wiremote import metrics as m
-from wiremote.pipeline import Placement
-from wiremote.sim import SimResult
+from wiremote.analysis import metrics as m
+from wiremote.config import build
+from wiremote.nodes.pipeline import Placement
+from wiremote.sim.simulator import SimResult
 
 
 def sim_summary(result: SimResult) -> dict:

@@ -6,10 +6,10 @@ from collections import Counter
 
 import numpy as np
 
-from wiremote import events as ev
-from wiremote.messages import STAGE_MESSAGES
-from wiremote.pipeline import Placement
-from wiremote.trajectory import ReferencePath
+from wiremote.model.trajectory import ReferencePath
+from wiremote.nodes import events as ev
+from wiremote.nodes.messages import STAGE_MESSAGES
+from wiremote.nodes.pipeline import Placement
 
 STAGE_NAMES = {cls.__name__ for cls in STAGE_MESSAGES}
 REJECT_REASONS = ("malformed", "auth", "replay", "stale")

@@ -14,10 +14,10 @@ from functools import partial
 
 import numpy as np
 
-from wiremote import build
-from wiremote.clock import ClockSpec
-from wiremote.config import Config
-from wiremote.messages import WIRE_BYTES
+from wiremote.config import build
+from wiremote.config.schema import Config
+from wiremote.nodes.clock import ClockSpec
+from wiremote.nodes.messages import WIRE_BYTES
 
 # Which link a datagram from node A to node B crosses.
 LINK_OF = {

@@ -8,7 +8,7 @@ import sys
 import time
 
 from netem.cli import register as register_netem_commands
-from wiremote.config import Config, ConfigError, default_toml, resolve
+from wiremote.config.schema import Config, ConfigError, default_toml, resolve
 
 EXIT_USAGE = 2
 
@@ -44,9 +44,9 @@ def load_config(args: argparse.Namespace) -> Config:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from wiremote.report import format_table, sim_summary
-    from wiremote.runlog import write_sim_run
-    from wiremote.sim import simulate
+    from wiremote.analysis.summary import format_table, sim_summary
+    from wiremote.runs.writer import write_sim_run
+    from wiremote.sim.simulator import simulate
 
     config = load_config(args)
     result = simulate(config, keep_events=True, wall_clock=time.perf_counter)
@@ -117,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_sim)
     _register_services(subparsers)
     register_netem_commands(subparsers)
-    from wiremote import reporting, sweep
+    from wiremote.analysis import report as reporting
+    from wiremote.analysis import sweep
 
     sweep.register(subparsers)
     reporting.register(subparsers, add_run_options)

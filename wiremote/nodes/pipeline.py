@@ -16,9 +16,9 @@ import bisect
 import math
 from dataclasses import dataclass
 
-from wiremote.kinematics import Pose, RobotParams, wrap_angle
-from wiremote.messages import STAGE_MESSAGES
-from wiremote.slip import BinnedErrorModel, estimate_slip
+from wiremote.model.kinematics import Pose, RobotParams, wrap_angle
+from wiremote.model.slip import BinnedErrorModel, estimate_slip
+from wiremote.nodes.messages import STAGE_MESSAGES
 
 ARCHITECTURES = {"robot": 0, "controller": 5}
 STEPS = ("estimate", "error_model", "predict", "target", "control")

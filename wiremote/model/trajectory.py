@@ -14,7 +14,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 
-from wiremote.kinematics import Pose
+from wiremote.model.kinematics import Pose
 
 SAMPLE_SPACING_MM = 1.0
 

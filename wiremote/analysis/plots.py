@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wiremote import metrics as m
+from wiremote.analysis import metrics as m
 
 
 def _stage(record) -> tuple[np.ndarray, np.ndarray]:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from wiremote.kinematics import Pose, RobotParams, wrap_angle
-from wiremote.slip import BinnedErrorModel
+from wiremote.model.kinematics import Pose, RobotParams, wrap_angle
+from wiremote.model.slip import BinnedErrorModel
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,3 @@
+"""What a run means: the metrics, the one summary builder (`result.json`, `--json`), sweeps, tables
+and figures.
+"""

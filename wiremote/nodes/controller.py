@@ -1,0 +1,210 @@
+"""The controller node: runs steps 1..k of the pipeline and sends the stage stream to the robot."""
+
+from __future__ import annotations
+
+from collections import deque
+
+from wiremote.model.control import ControlGains, ControlLaw
+from wiremote.model.kinematics import Pose, RobotParams
+from wiremote.model.slip import BinnedErrorModel, SlipTable
+from wiremote.model.trajectory import ReferencePath, TargetSelector
+from wiremote.nodes import events as ev
+from wiremote.nodes.messages import (
+    ModelledPose,
+    Observation,
+    PoseEstimate,
+    PredictedPose,
+    RelayedObservation,
+    RobotStatus,
+    TargetedPose,
+    WheelCommand,
+)
+from wiremote.nodes.node import (
+    DelayPredictor,
+    LearnerParams,
+    Node,
+    SyncParams,
+)
+from wiremote.nodes.pipeline import CommandHistory, Placement, PoseEstimator, Predictor, SlipLearner
+from wiremote.nodes.strategies import SendStrategy
+
+
+class ControllerNode(Node):
+    """Runs steps 1..cut of the pipeline and sends the stage message over the wireless link."""
+
+    name = "controller"
+
+    def __init__(
+        self,
+        *,
+        placement: Placement,
+        robot: RobotParams,
+        gains: ControlGains,
+        path: ReferencePath,
+        prior: SlipTable,
+        learner: LearnerParams,
+        delay_predictor: DelayPredictor,
+        strategy: SendStrategy,
+        sync: SyncParams,
+        start_ns: int,
+    ):
+        super().__init__(sync, ("camera", "robot"), start_ns)
+        self.placement = placement
+        self.robot = robot
+        self.cut = placement.cut
+        self.stage_type = placement.stage_message
+        self.strategy = strategy
+        self.delay_predictor = delay_predictor
+        self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)
+        self.estimator = PoseEstimator(robot.max_wheel_speed_mm_s)
+        self.model = BinnedErrorModel(prior, learner.forgetting, learner.prior_weight)
+        self.learner = SlipLearner(self.model, robot, learner.interval_s)
+        self.selector = TargetSelector(path, gains.lookahead_mm)
+        self.law = ControlLaw(robot, gains)
+        self.history = CommandHistory()  # what the robot reported, in our clock
+        self.pose_predictor = Predictor(robot)
+        self.history_known_until_ns = -1
+        self._last_applied_robot_ns = -1
+        self._pending: deque[tuple[int, int, float, float]] = deque()  # cut 5: (seq, sent_ns, left, right)
+        self._sent_ns: dict[int, int] = {}
+        self._latest: tuple[int, int, Pose] | None = None  # (obs_seq, capture in our clock, pose)
+        self._newest_obs_seq = -1
+        self._learn_queue: deque[tuple[int, Pose]] = deque()
+        self._stream_due_ns: int | None = None
+
+    def next_timer_ns(self) -> int | None:
+        due = super().next_timer_ns()
+        if self._stream_due_ns is not None:
+            due = self._stream_due_ns if due is None else min(due, self._stream_due_ns)
+        return due
+
+    def handle_timer(self, now_ns: int) -> None:
+        self._run_sync(now_ns)
+        if self._stream_due_ns is not None and now_ns >= self._stream_due_ns:
+            self._send_stage(now_ns)
+            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
+
+    def handle_message(self, peer: str, message, now_ns: int) -> None:
+        if self._handle_sync(peer, message, now_ns):
+            return
+        if isinstance(message, Observation) and peer == "camera":
+            self._on_observation(message, now_ns)
+        elif isinstance(message, RobotStatus) and peer == "robot":
+            self._on_status(message, now_ns)
+        else:
+            self._reject(now_ns, "unexpected", f"{type(message).__name__} from {peer}")
+
+    # --- inputs ---------------------------------------------------------------
+    def _on_observation(self, obs: Observation, now_ns: int) -> None:
+        clock = self.peer_clocks["camera"]
+        if not clock.synced:
+            return  # capture time cannot be placed in our clock yet
+        if obs.seq <= self._newest_obs_seq:
+            self._reject(now_ns, "outdated", f"observation {obs.seq}")
+            return
+        self._newest_obs_seq = obs.seq
+        capture_ns = clock.to_local(obs.capture_ns)
+        pose = Pose(obs.x_mm, obs.y_mm, obs.theta_rad)
+        if self.cut >= 1:
+            estimate = self.estimator.estimate(capture_ns, pose)
+            if estimate is None:
+                self._reject(now_ns, "implausible", f"observation {obs.seq}")
+                return
+            pose = estimate
+        self._latest = (obs.seq, capture_ns, pose)
+        self._events.append(ev.ObservationUsed(now_ns, obs.seq, now_ns - capture_ns))
+        if self.cut >= 2:
+            self._learn_queue.append((capture_ns, pose))
+            self._learn(now_ns)
+        if self._stream_due_ns is None:
+            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
+
+    def _on_status(self, status: RobotStatus, now_ns: int) -> None:
+        clock = self.peer_clocks["robot"]
+        if not clock.synced:
+            return
+        feedback = self.delay_predictor.feedback or self.cut < 5
+        for applied in status.applied:
+            if applied.applied_ns <= self._last_applied_robot_ns:
+                continue
+            self._last_applied_robot_ns = applied.applied_ns
+            applied_ns = clock.to_local(applied.applied_ns)
+            if feedback:
+                self.history.add(applied_ns, applied.left_mm_s, applied.right_mm_s)
+            sent = self._sent_ns.get(applied.source_seq)
+            if sent is not None:
+                delay = applied_ns - sent
+                self._events.append(
+                    ev.StreamDelay(now_ns, applied.source_seq, delay, self.predicted_delay_ns)
+                )
+                if self.delay_predictor.kind == "ewma":
+                    self.predicted_delay_ns += int(
+                        self.delay_predictor.gain * (delay - self.predicted_delay_ns)
+                    )
+            while feedback and self._pending and self._pending[0][0] <= applied.source_seq:
+                self._pending.popleft()
+        if feedback:
+            self.history_known_until_ns = max(self.history_known_until_ns, clock.to_local(status.sent_ns))
+        # Lengths may differ in a hostile datagram: pair what pairs, never raise.
+        for echo_seq, received_ns in zip(status.echo_seqs, status.echo_received_ns, strict=False):
+            sent = self._sent_ns.get(echo_seq)
+            if sent is not None:
+                self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
+        if self.cut >= 2:
+            self._learn(now_ns)
+
+    def peer_restarted(self, peer: str, now_ns: int) -> None:
+        super().peer_restarted(peer, now_ns)
+        if peer == "camera":
+            self._newest_obs_seq = -1
+        elif peer == "robot":
+            self._last_applied_robot_ns = -1
+
+    def _learn(self, now_ns: int) -> None:
+        # Slip can only be solved over a span whose commands the robot has reported.
+        while self._learn_queue and self._learn_queue[0][0] <= self.history_known_until_ns:
+            capture_ns, pose = self._learn_queue.popleft()
+            for (wheel, b), error in self.learner.add(capture_ns, pose, self.history).items():
+                self._events.append(ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b]))
+
+    # --- output ---------------------------------------------------------------
+    def _send_stage(self, now_ns: int) -> None:
+        assert self._latest is not None
+        obs_seq, capture_ns, pose = self._latest
+        seq = self._next_seq("stage")
+        cut = self.cut
+        if cut == 0:
+            message = RelayedObservation(seq, now_ns, obs_seq, capture_ns, *pose)
+        elif cut == 1:
+            message = PoseEstimate(seq, now_ns, obs_seq, capture_ns, *pose)
+        elif cut == 2:
+            message = ModelledPose(seq, now_ns, obs_seq, capture_ns, *pose, *self.model.snapshot())
+        else:
+            act_ns = now_ns + self.predicted_delay_ns
+            assumed = [(sent + self.predicted_delay_ns, (l, r)) for _, sent, l, r in self._pending]
+            # Reported history is final up to the last status; pending commands are assumptions.
+            settled = self.history_known_until_ns if self.delay_predictor.feedback else -1
+            predicted = self.pose_predictor.predict(
+                capture_ns, pose, act_ns, self.history, self.model, settled, assumed
+            )
+            if cut == 3:
+                message = PredictedPose(seq, now_ns, act_ns, *predicted, *self.model.snapshot())
+            else:
+                target = self.selector.target_for(predicted)
+                if cut == 4:
+                    message = TargetedPose(seq, now_ns, act_ns, *predicted, *target, *self.model.snapshot())
+                else:
+                    left, right = self.law.commands(predicted, target, self.model)
+                    message = WheelCommand(seq, now_ns, left, right)
+                    if self.delay_predictor.feedback:
+                        self._pending.append((seq, now_ns, left, right))
+                    else:
+                        # Assumed to act after the predicted delay, and never corrected.
+                        self.history.add(act_ns, left, right)
+                        self.history_known_until_ns = act_ns
+        self._sent_ns[seq] = now_ns
+        if len(self._sent_ns) > 512:
+            del self._sent_ns[next(iter(self._sent_ns))]
+        self._outgoing.append(("robot", message))
+        self._events.append(ev.StageSent(now_ns, seq, cut))
+        self.strategy.on_sent(seq, now_ns)

@@ -1,0 +1,143 @@
+"""Camera, controller and robot as sans-IO state machines.
+
+Like aioquic's QuicConnection, a node never reads a clock, opens a socket,
+sleeps or draws unseeded randomness. Its inputs are
+
+    handle_message(peer, message, now_ns)   a decoded datagram and when it arrived
+    handle_timer(now_ns)                    the timer it asked for fired
+
+and its outputs, which the driver drains after each input, are
+
+    take_outgoing() -> [(peer, message)]    datagrams to send
+    take_events()   -> [event]              records for the run log
+    next_timer_ns() -> int | None           when it next wants handle_timer
+
+All times are the node's own clock, integer nanoseconds. The simulator
+(wiremote.sim.simulator) and the asyncio services drive these same classes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from wiremote.nodes import events as ev
+from wiremote.nodes.clock import PeerClock
+from wiremote.nodes.messages import (
+    SyncReply,
+    SyncRequest,
+)
+
+STOP = (0.0, 0.0)
+MAX_ECHOES_PER_STATUS = 16
+
+
+@dataclass(frozen=True)
+class CameraParams:
+    fps: float = 30.0
+    position_noise_mm: float = 0.5  # standard deviation of each coordinate
+    heading_noise_rad: float = 0.005
+
+
+@dataclass(frozen=True)
+class SyncParams:
+    """How often a node measures a peer's clock: fast until it has a few samples."""
+
+    fast_interval_ms: float = 50.0
+    fast_samples: int = 8
+    interval_ms: float = 500.0
+
+
+@dataclass(frozen=True)
+class LearnerParams:
+    interval_s: float = 1.0  # observations per least-squares slip estimate
+    forgetting: float = 0.2  # the smallest weight a new estimate gets
+    prior_weight: float = 2.0  # the prior counts as this many estimates
+
+
+@dataclass(frozen=True)
+class DelayPredictor:
+    """How the controller predicts the delay until a message it sends acts on the wheels."""
+
+    kind: str = "ewma"  # ewma: follow the measured delays; fixed: always `initial_ms`
+    initial_ms: float = 10.0
+    gain: float = 0.1  # EWMA weight of a new measurement
+    # Correct the command history with the robot's reports of when each command
+    # acted. Off, the controller relies on its own send log shifted by the
+    # predicted delay alone (the source study's architecture 1, literally).
+    feedback: bool = True
+
+
+class Node:
+    """What the three nodes share: outputs, sequence numbers, clock synchronisation."""
+
+    name = "node"
+
+    def __init__(self, sync: SyncParams, sync_peers: tuple[str, ...], start_ns: int):
+        self._outgoing: list[tuple[str, object]] = []
+        self._events: list = []
+        self._seq: dict[str, int] = {}
+        self.sync = sync
+        self.peer_clocks = {peer: PeerClock() for peer in sync_peers}
+        self._sync_due_ns = dict.fromkeys(sync_peers, start_ns)
+        self._sync_requests: dict[str, dict[int, int]] = {peer: {} for peer in sync_peers}
+
+    # --- outputs --------------------------------------------------------------
+    def take_outgoing(self) -> list[tuple[str, object]]:
+        out, self._outgoing = self._outgoing, []
+        return out
+
+    def take_events(self) -> list:
+        out, self._events = self._events, []
+        return out
+
+    def next_timer_ns(self) -> int | None:
+        return min(self._sync_due_ns.values(), default=None)
+
+    def _next_seq(self, stream: str) -> int:
+        seq = self._seq.get(stream, 0)
+        self._seq[stream] = seq + 1
+        return seq
+
+    # --- clock synchronisation ---------------------------------------------------
+    def _run_sync(self, now_ns: int) -> None:
+        for peer, due in self._sync_due_ns.items():
+            if now_ns < due:
+                continue
+            seq = self._next_seq("sync")
+            pending = self._sync_requests[peer]
+            pending[seq] = now_ns
+            if len(pending) > 16:  # replies that never came
+                del pending[min(pending)]
+            self._outgoing.append((peer, SyncRequest(seq, now_ns)))
+            fast = len(self.peer_clocks[peer].samples) < self.sync.fast_samples
+            interval = self.sync.fast_interval_ms if fast else self.sync.interval_ms
+            self._sync_due_ns[peer] = now_ns + int(interval * 1e6)
+
+    def _handle_sync(self, peer: str, message, now_ns: int) -> bool:
+        if isinstance(message, SyncRequest):
+            reply = SyncReply(self._next_seq("sync_reply"), now_ns, message.seq, message.sent_ns, now_ns)
+            self._outgoing.append((peer, reply))
+            return True
+        if isinstance(message, SyncReply):
+            t1 = self._sync_requests.get(peer, {}).pop(message.request_seq, None)
+            if t1 is None or t1 != message.request_sent_ns:
+                self._events.append(ev.Rejected(now_ns, "unexpected", f"sync reply {message.request_seq}"))
+                return True
+            clock = self.peer_clocks[peer]
+            clock.add_sample(t1, message.request_received_ns, message.sent_ns, now_ns)
+            delay = (now_ns - t1) - (message.sent_ns - message.request_received_ns)
+            self._events.append(ev.ClockSample(now_ns, peer, int(clock.offset_ns(now_ns)), delay))
+            return True
+        return False
+
+    def _reject(self, now_ns: int, reason: str, detail: str) -> None:
+        self._events.append(ev.Rejected(now_ns, reason, detail))
+
+    def peer_restarted(self, peer: str, now_ns: int) -> None:
+        """The peer is a new process (the transport saw a newer epoch): its sequence
+        numbers start again and its clock may differ, so forget what depended on them."""
+        if peer in self.peer_clocks:
+            self.peer_clocks[peer] = PeerClock()
+            self._sync_requests[peer].clear()
+            self._sync_due_ns[peer] = now_ns
+        self._events.append(ev.PeerRestarted(now_ns, peer))

@@ -1,0 +1,186 @@
+"""The robot node: runs steps k+1..5 every tick, applies the wheel speeds, reports its status."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+from wiremote.model.control import ControlGains, ControlLaw
+from wiremote.model.kinematics import Pose, RobotParams
+from wiremote.model.slip import BinnedErrorModel, SlipTable
+from wiremote.model.trajectory import ReferencePath, TargetSelector
+from wiremote.nodes import events as ev
+from wiremote.nodes.messages import (
+    AppliedCommand,
+    RobotStatus,
+)
+from wiremote.nodes.node import (
+    MAX_ECHOES_PER_STATUS,
+    STOP,
+    LearnerParams,
+    Node,
+    SyncParams,
+)
+from wiremote.nodes.pipeline import CommandHistory, Placement, PoseEstimator, Predictor, SlipLearner
+
+
+class RobotNode(Node):
+    """Applies wheel commands every tick, running steps cut+1..5 itself.
+
+    It carries no sensors: the pose it works from (cuts 0-2) is the camera's,
+    relayed by the controller, and it knows exactly which commands it applied
+    since, which is what makes robot-side prediction accurate.
+    """
+
+    name = "robot"
+
+    def __init__(
+        self,
+        *,
+        placement: Placement,
+        robot: RobotParams,
+        gains: ControlGains,
+        path: ReferencePath,
+        prior: SlipTable,
+        learner: LearnerParams,
+        sync: SyncParams,
+        start_ns: int,
+        status_history: int = 8,
+    ):
+        # Capture times arrive in the controller's clock only below cut 3.
+        super().__init__(sync, ("controller",) if placement.cut <= 2 else (), start_ns)
+        self.placement = placement
+        self.robot = robot
+        self.cut = placement.cut
+        self.stage_type = placement.stage_message
+        self.tick_ns = int(robot.tick_ms * 1e6)
+        self.timeout_ns = int(robot.command_timeout_ms * 1e6)
+        self.estimator = PoseEstimator(robot.max_wheel_speed_mm_s)
+        self.model = BinnedErrorModel(prior, learner.forgetting, learner.prior_weight)
+        self.learner = SlipLearner(self.model, robot, learner.interval_s)
+        self.selector = TargetSelector(path, gains.lookahead_mm)
+        self.law = ControlLaw(robot, gains)
+        self.history = CommandHistory()
+        self.pose_predictor = Predictor(robot)
+        self.wheels = STOP  # commanded (v'_l, v'_r) in force
+        self._tick_due_ns = start_ns
+        self._applied: deque[AppliedCommand] = deque(maxlen=status_history)
+        self._latest = None  # newest stage message
+        self._newest_stage_seq = -1
+        self._latest_fresh = False  # not yet acted on
+        self._last_input_ns: int | None = None
+        self._stopped = True
+        self._estimate: tuple[int, Pose] | None = None  # cuts 0-2: (capture in our clock, pose)
+        self._echoes: list[tuple[int, int]] = []  # (seq, received) since the last status
+
+    def next_timer_ns(self) -> int:
+        due = super().next_timer_ns()
+        return self._tick_due_ns if due is None else min(due, self._tick_due_ns)
+
+    def tick_due(self, now_ns: int) -> bool:
+        return now_ns >= self._tick_due_ns
+
+    def handle_message(self, peer: str, message, now_ns: int) -> None:
+        if self._handle_sync(peer, message, now_ns):
+            return
+        if type(message) is not self.stage_type or peer != "controller":
+            self._reject(now_ns, "unexpected", f"{type(message).__name__} from {peer}")
+            return
+        if message.seq <= self._newest_stage_seq:
+            # An older message never overrides a newer one.
+            self._reject(now_ns, "outdated", f"stage {message.seq}")
+            return
+        if self.cut <= 2:
+            clock = self.peer_clocks["controller"]
+            if not clock.synced:
+                return
+            capture_ns = clock.to_local(message.capture_ns)
+            pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
+            if self._estimate is not None and capture_ns <= self._estimate[0]:
+                # The same observation again (the stream repeats it until a new one comes).
+                self._latest, self._newest_stage_seq = message, message.seq
+                self._echo(message.seq, now_ns)
+                return
+            if self.cut == 0:
+                pose = self.estimator.estimate(capture_ns, pose)
+                if pose is None:
+                    self._reject(now_ns, "implausible", f"observation {message.obs_seq}")
+                    return
+            if self.cut == 2:
+                self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
+            self._estimate = (capture_ns, pose)
+            self._events.append(ev.ObservationUsed(now_ns, message.obs_seq, now_ns - capture_ns))
+            if self.cut <= 1:
+                for (wheel, b), error in self.learner.add(capture_ns, pose, self.history).items():
+                    self._events.append(
+                        ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b])
+                    )
+        self._latest, self._latest_fresh = message, True
+        self._newest_stage_seq = message.seq
+        self._last_input_ns = now_ns
+        self._echo(message.seq, now_ns)
+
+    def _echo(self, seq: int, received_ns: int) -> None:
+        if len(self._echoes) < MAX_ECHOES_PER_STATUS:  # beyond that the stream is far too fast
+            self._echoes.append((seq, received_ns))
+
+    def peer_restarted(self, peer: str, now_ns: int) -> None:
+        super().peer_restarted(peer, now_ns)
+        if peer == "controller":
+            self._newest_stage_seq = -1
+
+    def handle_timer(self, now_ns: int) -> None:
+        self._run_sync(now_ns)
+        if now_ns >= self._tick_due_ns:
+            self._tick(now_ns)
+
+    def _tick(self, now_ns: int) -> None:
+        lateness = now_ns - self._tick_due_ns
+        self._tick_due_ns += self.tick_ns
+        if self._tick_due_ns <= now_ns:  # a stall longer than a tick: skip, do not burst
+            self._tick_due_ns = now_ns + self.tick_ns - (now_ns - self._tick_due_ns) % self.tick_ns
+        silence = now_ns - self._last_input_ns if self._last_input_ns is not None else math.inf
+        if silence > self.timeout_ns:
+            wheels, source = STOP, -1
+            if not self._stopped:
+                self._stopped = True
+                self._events.append(ev.Watchdog(now_ns, 1, int(silence)))
+        else:
+            if self._stopped:
+                self._stopped = False
+                self._events.append(ev.Watchdog(now_ns, 0, int(silence)))
+            wheels, source = self._decide(now_ns)
+        if wheels != self.wheels:
+            self.wheels = wheels
+            self.history.add(now_ns, *wheels)
+            self._applied.append(AppliedCommand(source, now_ns, *wheels))
+            self._events.append(ev.CommandApplied(now_ns, source, *wheels))
+        self._events.append(ev.Tick(now_ns, lateness, *self.wheels))
+        echo_seqs = tuple(seq for seq, _ in self._echoes)
+        echo_received = tuple(t for _, t in self._echoes)
+        self._echoes.clear()
+        status = RobotStatus(self._next_seq("status"), now_ns, tuple(self._applied), echo_seqs, echo_received)
+        self._outgoing.append(("controller", status))
+
+    def _decide(self, now_ns: int) -> tuple[tuple[float, float], int]:
+        message = self._latest
+        cut = self.cut
+        if cut >= 3 and not self._latest_fresh:
+            return self.wheels, self._applied[-1].source_seq if self._applied else -1
+        self._latest_fresh = False
+        if cut == 5:
+            return (message.left_mm_s, message.right_mm_s), message.seq
+        if cut >= 3:
+            self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
+            pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
+            if cut == 4:
+                target = (message.target_x_mm, message.target_y_mm)
+            else:
+                target = self.selector.target_for(pose)
+            return self.law.commands(pose, target, self.model), message.seq
+        # Cuts 0-2: predict from the capture to now with the commands we know we applied.
+        capture_ns, pose = self._estimate
+        # Our own history is final up to now.
+        predicted = self.pose_predictor.predict(capture_ns, pose, now_ns, self.history, self.model, now_ns)
+        target = self.selector.target_for(predicted)
+        return self.law.commands(predicted, target, self.model), message.seq

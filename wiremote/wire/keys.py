@@ -1,0 +1,39 @@
+"""The shared key of a deployment: from --key-file, $WIREMOTE_KEY_FILE or $WIREMOTE_KEY.
+
+The one module of the wire layer that reads a file or the environment; the shells call it at start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from wiremote.wire.codec import INSECURE_KEY, MIN_KEY_BYTES
+
+
+def load_key(key_file: str | None, environ: Mapping[str, str], insecure: bool) -> bytes:
+    """The shared key: --key-file, else $WIREMOTE_KEY_FILE, else $WIREMOTE_KEY; raises KeyMissing."""
+    path = key_file or environ.get("WIREMOTE_KEY_FILE")
+    if path:
+        try:
+            with open(path, "rb") as f:
+                key = f.read().strip()
+        except OSError as e:
+            raise KeyMissing(f"cannot read key file {path}: {e.strerror}") from None
+    elif environ.get("WIREMOTE_KEY"):
+        key = environ["WIREMOTE_KEY"].strip().encode()
+    elif insecure:
+        return INSECURE_KEY
+    else:
+        raise KeyMissing(
+            "no key: give --key-file FILE, or set WIREMOTE_KEY_FILE or WIREMOTE_KEY "
+            "(the same secret on every node), or pass --insecure to run unauthenticated"
+        )
+    if len(key) < MIN_KEY_BYTES:
+        raise KeyMissing(
+            f"key too short ({len(key)} bytes); use at least {MIN_KEY_BYTES}, e.g. 32 random hex bytes"
+        )
+    return key
+
+
+class KeyMissing(Exception):
+    """A service cannot start: no usable key (and not --insecure)."""
