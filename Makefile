@@ -15,8 +15,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/wiremote run --duration 20
 
-test: $(STAMP)
-	$(BIN)/ruff check .
+test: lint
 	$(BIN)/python -m pytest -q
 
 # The build context of the image (Dockerfile): wiremote's wheel and its dependencies', and a key
@@ -32,8 +31,10 @@ soak: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
 
+# Style, the layers' import contracts (pyproject [tool.importlinter]) and the types.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports --no-cache
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

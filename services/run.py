@@ -39,9 +39,8 @@ from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.nodes.pipeline import Placement
-from wiremote.sim.simulator import LINK_OF
+from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, proxy_seed
 
-NODES = ("robot", "controller", "camera")
 READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
@@ -115,14 +114,7 @@ class System:
         self.out.mkdir(parents=True, exist_ok=True)
         config_file = self.out / "config.toml"
         config_file.write_text(tomli_w.dumps(self.config.as_tree()))
-        names = (
-            "controller",
-            "robot",
-            "camera",
-            "truth",
-            "proxy_camera_controller",
-            "proxy_controller_robot",
-        )
+        names = (*NODES, "truth", *PROXY_OF.values())
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         p = self.ports
 
@@ -130,25 +122,20 @@ class System:
             return f"127.0.0.1:{p[name]}"
 
         c = self.config
-        seed = c["seed"]
-        self._spawn(
-            "proxy_camera_controller",
-            ["proxy", "--listen", at("proxy_camera_controller"), "--upstream", at("controller"),
-             "--netem", c.link("camera_controller"), "--netem-down", c.link("controller_camera"),
-             "--seed", str(seed * 2 + 1)],
-        )  # fmt: skip
-        self._spawn(
-            "proxy_controller_robot",
-            ["proxy", "--listen", at("proxy_controller_robot"), "--upstream", at("robot"),
-             "--netem", c.link("controller_robot"), "--netem-down", c.link("robot_controller"),
-             "--seed", str(seed * 2 + 2)],
-        )  # fmt: skip
+        for link, proxy in PROXY_OF.items():
+            _, receiver = ENDPOINTS[link]
+            self._spawn(
+                proxy,
+                ["proxy", "--listen", at(proxy), "--upstream", at(receiver),
+                 "--netem", c.link(link), "--netem-down", c.link(REVERSE_OF[link]),
+                 "--seed", str(proxy_seed(c["seed"], link))],
+            )  # fmt: skip
         common = ["--config", str(config_file), "--out", str(self.out)]
         self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth")])
         self._spawn("controller", ["controller", *common, "--listen", at("controller"),
-                                   "--robot", at("proxy_controller_robot")])  # fmt: skip
+                                   "--robot", at(PROXY_OF["controller_robot"])])  # fmt: skip
         self._spawn("camera", ["camera", *common, "--listen", at("camera"), "--truth", at("truth"),
-                               "--controller", at("proxy_camera_controller")])  # fmt: skip
+                               "--controller", at(PROXY_OF["camera_controller"])])  # fmt: skip
         self._wait_ready()
         self.go_ns = time.monotonic_ns()
         (self.out / "run.json").write_text(

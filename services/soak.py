@@ -55,18 +55,17 @@ from pathlib import Path
 
 import numpy as np
 
-from services.run import NODES, System, default_out_dir, free_ports, read_rows
+from services.run import System, default_out_dir, free_ports, read_rows
 from wiremote.analysis import metrics as m
 from wiremote.config import build
 from wiremote.config.schema import Config
-from wiremote.sim.simulator import LINK_OF
+from wiremote.topology import LINK_OF, NODES, PROXY_OF, REVERSE_OF
 
 RECOVERY_HOLD_S = 1.0
 MIN_THRESHOLD_MM = 10.0
 SAMPLE_S = 1.0
 TICK_S = 0.05
 HTTP_TIMEOUT_S = 2.0
-PROXIES = {"camera_controller": "proxy_camera_controller", "controller_robot": "proxy_controller_robot"}
 # Which proxy and direction carries each directed link.
 LINK_PATH = {
     "camera_controller": ("camera_controller", "up"),
@@ -133,8 +132,8 @@ class Schedule:
             except (KeyError, TypeError, ValueError) as e:
                 raise ScheduleError(f"{where}: needs at_s and for_s as numbers ({e})") from None
             if kind == "link":
-                if fault.link not in PROXIES or fault.direction not in ("up", "down", "both"):
-                    raise ScheduleError(f"{where}: link is one of {sorted(PROXIES)}, direction up|down|both")
+                if fault.link not in PROXY_OF or fault.direction not in ("up", "down", "both"):
+                    raise ScheduleError(f"{where}: link is one of {sorted(PROXY_OF)}, direction up|down|both")
                 try:
                     parse_profile(fault.netem)
                 except ProfileError as e:
@@ -217,8 +216,8 @@ class SoakSystem(System):
 def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     """Run the schedule; return the report (also written to out/soak.json)."""
     duration = config["duration_s"]
-    ports = dict(zip(PROXIES, free_ports(len(PROXIES)), strict=True))
-    extra = {PROXIES[link]: ["--control", f"127.0.0.1:{port}"] for link, port in ports.items()}
+    ports = dict(zip(PROXY_OF, free_ports(len(PROXY_OF)), strict=True))
+    extra = {PROXY_OF[link]: ["--control", f"127.0.0.1:{port}"] for link, port in ports.items()}
     system = SoakSystem(config, out, os.environ.get("WIREMOTE_KEY"), extra)
     pending = list(schedule.faults)
     active: list[Fault] = []
@@ -250,7 +249,7 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
                         if f.direction in ("up", "both"):
                             set_profile(f.link, "up", config.link(f.link))
                         if f.direction in ("down", "both"):
-                            set_profile(f.link, "down", config.link(LINK_OF_REVERSE[f.link]))
+                            set_profile(f.link, "down", config.link(REVERSE_OF[f.link]))
                     else:
                         system.restart(f.node)
                     log.append({"t_s": round(t, 3), "end": f.name})
@@ -285,7 +284,6 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     return report
 
 
-LINK_OF_REVERSE = {"camera_controller": "controller_camera", "controller_robot": "robot_controller"}
 
 
 # --- analysis -----------------------------------------------------------------------------------
@@ -469,10 +467,7 @@ def register(subparsers, add_run_options) -> None:
     p.set_defaults(func=main)
 
 
-def main(args: argparse.Namespace) -> int:
-    from wiremote.cli.main import load_config
-
-    config = load_config(args)
+def main(args: argparse.Namespace, config: Config) -> int:
     try:
         schedule = Schedule.load(args.schedule, config["duration_s"])
     except ScheduleError as e:

@@ -31,12 +31,11 @@ from netem.cli import _run_loop, _wait_for_signal
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, ProxyConfig, UdpProxy
 from services.base import address, resolve_udp
-from services.run import NODES, read_rows, realtime_summary
+from services.run import read_rows, realtime_summary
 from wiremote.config import build
 from wiremote.config.schema import Config
+from wiremote.topology import FORWARD_LINKS, NODES, REVERSE_OF, proxy_seed
 
-LINKS = {"camera_controller": "controller_camera", "controller_robot": "robot_controller"}
-LINK_SEED = {"camera_controller": 1, "controller_robot": 2}  # as `wiremote run`: seed·2 + this
 RESOLVE_TIMEOUT_S = 120.0
 POLL_S = 0.5
 
@@ -45,7 +44,7 @@ POLL_S = 0.5
 
 
 def link_main(args: argparse.Namespace, config: Config) -> int:
-    forward, reverse = args.link, LINKS[args.link]
+    forward, reverse = args.link, REVERSE_OF[args.link]
     try:
         up, down = parse_profile(config.link(forward)), parse_profile(config.link(reverse))
     except ProfileError as e:  # the config validated them already; a trace file may be missing here
@@ -74,7 +73,7 @@ async def _serve_link(args, config: Config, up, down) -> int:
             upstream=Address(host, port),
             up_profile=up,
             down_profile=down,
-            seed=config["seed"] * 2 + LINK_SEED[args.link],
+            seed=proxy_seed(config["seed"], args.link),
         )
     )
     await proxy.start()
@@ -175,12 +174,12 @@ def register(subparsers, add_run_options) -> None:
         "(and back through its reverse), as `wiremote run` places on each link. The upstream may be "
         "a host or compose service name: it is looked up until it resolves.",
     )
-    p.add_argument("link", choices=sorted(LINKS), help="which link this proxy carries")
+    p.add_argument("link", choices=sorted(FORWARD_LINKS), help="which link this proxy carries")
     add_run_options(p)
     p.add_argument("--listen", type=address, required=True, metavar="H:P", help="where the sender sends")
     p.add_argument("--upstream", type=address, required=True, metavar="H:P", help="the receiver")
     p.add_argument("--control", type=address, default=None, metavar="H:P", help="serve the control API here")
-    p.set_defaults(func=_with_config(link_main))
+    p.set_defaults(func=link_main)
 
     c = subparsers.add_parser(
         "collect",
@@ -200,13 +199,5 @@ def register(subparsers, add_run_options) -> None:
         metavar="S",
         help="stats files older than this many seconds before the start are a previous run's (default 60)",
     )
-    c.set_defaults(func=_with_config(collect_main))
+    c.set_defaults(func=collect_main)
 
-
-def _with_config(main):
-    def command(args: argparse.Namespace) -> int:
-        from wiremote.cli.main import load_config
-
-        return main(args, load_config(args))
-
-    return command

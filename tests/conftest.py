@@ -2,6 +2,8 @@
 
 import pytest
 
+from tests.scenarios import sim  # noqa: F401  (the `sim` fixture, for every test package)
+
 
 def pytest_collection_modifyitems(items):
     # Real sockets and timers on a shared VM whose host deschedules its vCPUs for tens of

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from tests.core.test_report import assert_png
+from tests.analysis.test_report import assert_png
 from wiremote.analysis.report import RUN_FIGURES
 from wiremote.cli.main import main
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from tests.core.test_strategies import optimum
+from tests.nodes.test_strategies import optimum
 
 pytestmark = pytest.mark.realtime
 

@@ -11,9 +11,9 @@ import numpy as np
 
 from wiremote.analysis.report import RunData, SweepData, deviation_of
 from wiremote.config import build
+from wiremote.topology import DISPLAY_ORDER
 
 DPI = 110
-LINK_ORDER = ("controller_robot", "robot_controller", "camera_controller", "controller_camera")
 
 
 def _plt():
@@ -86,7 +86,7 @@ def link_delay_figure(run: RunData, path: Path) -> Path:
     """One-way delay of each link over send time, and its CDF (lost datagrams counted in the title)."""
     plt = _plt()
     fig, (ax_t, ax_c) = plt.subplots(1, 2, figsize=(11, 4.0), gridspec_kw={"width_ratios": [1.6, 1]})
-    names = [n for n in LINK_ORDER if n in run.links] + [n for n in run.links if n not in LINK_ORDER]
+    names = [n for n in DISPLAY_ORDER if n in run.links] + [n for n in run.links if n not in DISPLAY_ORDER]
     # A reverse direction with the forward's profile adds nothing but clutter: skip unless it differs.
     c = run.config
     shown = [

@@ -22,16 +22,7 @@ from wiremote.analysis import metrics as m
 from wiremote.config import build
 from wiremote.config.schema import Config, resolve
 from wiremote.nodes import events as ev
-
-NODES = ("camera", "controller", "robot")
-# Which link a datagram from node A to node B crosses (as wiremote.sim.LINK_OF; repeated to keep
-# this module free of the simulator).
-LINK_OF = {
-    ("camera", "controller"): "camera_controller",
-    ("controller", "camera"): "controller_camera",
-    ("controller", "robot"): "controller_robot",
-    ("robot", "controller"): "robot_controller",
-}
+from wiremote.topology import LINK_OF, NODES
 
 
 class ReportError(ValueError):

@@ -68,17 +68,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     return run(load_config(args), args.out, args.json)
 
 
-def _service(module: str):
-    def command(args: argparse.Namespace) -> int:
-        import importlib
+def _with_config(main):
+    """A service's entry point, main(args, config), as a command: the CLI resolves the config."""
 
-        return importlib.import_module(module).main(args, load_config(args))
+    def command(args: argparse.Namespace) -> int:
+        return main(args, load_config(args))
 
     return command
 
 
 def _register_services(subparsers) -> None:
-    from services import camera, controller, robot
+    from services import camera, controller, robot, soak, stack
 
     run = subparsers.add_parser(
         "run",
@@ -91,13 +91,11 @@ def _register_services(subparsers) -> None:
     )
     add_run_options(run)
     run.set_defaults(func=cmd_run)
-    for module in (camera, controller, robot):
+    for module in (camera, controller, robot, stack, soak):
         module.register(subparsers, add_run_options)
-        subparsers.choices[module.__name__.rsplit(".", 1)[1]].set_defaults(func=_service(module.__name__))
-    from services import soak, stack
-
-    stack.register(subparsers, add_run_options)
-    soak.register(subparsers, add_run_options)
+    for name in ("camera", "controller", "robot", "link", "collect", "soak"):
+        parser = subparsers.choices[name]
+        parser.set_defaults(func=_with_config(parser.get_default("func")))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from netem import LinkModel, parse_profile
-from wiremote.config.schema import LINKS, Config
+from wiremote.config.schema import Config
 from wiremote.model.control import ControlGains
 from wiremote.model.kinematics import RobotParams
 from wiremote.model.slip import SlipTable, WorldSlip
@@ -24,16 +24,10 @@ from wiremote.nodes.node import CameraParams, DelayPredictor, LearnerParams, Syn
 from wiremote.nodes.pipeline import Placement
 from wiremote.nodes.robot import RobotNode
 from wiremote.nodes.strategies import make_strategy
+from wiremote.topology import LINKS
 
 # Independent random streams per purpose, all from the run's seed.
-STREAMS = (
-    "world",
-    "camera",
-    "camera_controller",
-    "controller_camera",
-    "controller_robot",
-    "robot_controller",
-)
+STREAMS = ("world", "camera", *LINKS)
 
 
 def rngs(seed: int) -> dict[str, np.random.Generator]:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from netem import ProfileError, parse_profile
+from wiremote.topology import FORWARD_OF
 
 
 class ConfigError(ValueError):
@@ -188,8 +189,6 @@ for _node in ("camera", "controller", "robot"):
     SCHEMA[f"clocks.{_node}.offset_s"] = Key(0.0, number(-1e6, 1e6), f"{_node} clock offset from true time")
     SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(0.0, number(-1000, 1000), f"{_node} clock drift")
 
-LINKS = ("camera_controller", "controller_camera", "controller_robot", "robot_controller")
-REVERSE = {"controller_camera": "camera_controller", "robot_controller": "controller_robot"}
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
@@ -283,7 +282,7 @@ def resolve(
         except ValueError as e:
             raise ConfigError(key, str(e)) from None
     # A link direction given alone also sets its reverse.
-    for reverse, forward in REVERSE.items():
+    for reverse, forward in FORWARD_OF.items():
         key_r, key_f = f"links.{reverse}", f"links.{forward}"
         if key_f in values and not values.get(key_r):
             values[key_r] = values[key_f]
@@ -291,7 +290,7 @@ def resolve(
             values[key_f] = values[key_r]
     resolved = {key: copy.deepcopy(spec.default) for key, spec in SCHEMA.items()}
     resolved.update(values)
-    for reverse, forward in REVERSE.items():
+    for reverse, forward in FORWARD_OF.items():
         if not resolved[f"links.{reverse}"]:
             resolved[f"links.{reverse}"] = resolved[f"links.{forward}"]
     _check_consistency(resolved)

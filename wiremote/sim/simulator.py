@@ -18,14 +18,7 @@ from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes.clock import ClockSpec
 from wiremote.nodes.messages import WIRE_BYTES
-
-# Which link a datagram from node A to node B crosses.
-LINK_OF = {
-    ("camera", "controller"): "camera_controller",
-    ("controller", "camera"): "controller_camera",
-    ("controller", "robot"): "controller_robot",
-    ("robot", "controller"): "robot_controller",
-}
+from wiremote.topology import LINK_OF
 
 _TIMER, _DELIVER = 0, 1
 

@@ -64,6 +64,7 @@ from wiremote.nodes.messages import (
     TargetedPose,
     WheelCommand,
 )
+from wiremote.topology import NODES
 
 PROTOCOL_VERSION = 1
 MAC_BYTES = 32  # HMAC-SHA256
@@ -79,7 +80,6 @@ INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
 WINDOW = 64  # anti-replay window, in sequence numbers
 INSECURE_KEY = b"wiremote-insecure-published-key"
 MIN_KEY_BYTES = 16
-NODES = ("camera", "controller", "robot")
 
 REASONS = ("malformed", "auth", "replay", "stale")
 

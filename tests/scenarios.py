@@ -1,3 +1,5 @@
+"""Shared simulated scenarios: an ideal world, the square with sharp corners, and a `sim` fixture."""
+
 import pytest
 
 from wiremote.analysis.summary import sim_summary

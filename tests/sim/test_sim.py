@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from tests.core.conftest import SQUARE
+from tests.scenarios import SQUARE
 
 
 @pytest.mark.parametrize("architecture", ["controller", "robot"])

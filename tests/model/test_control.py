@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from tests.core.conftest import IDEAL
+from tests.scenarios import IDEAL
 from wiremote.model.control import ControlGains, ControlLaw
 from wiremote.model.kinematics import Pose, RobotParams, integrate
 from wiremote.model.trajectory import TargetSelector, circle
