@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean wheels soak
+.PHONY: demo test bench lint clean wheels soak fuzz
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,10 @@ wheels: $(STAMP)
 # A long soak with the default fault schedule (10 minutes of faults and recoveries).
 soak: $(STAMP)
 	$(BIN)/wiremote soak --duration 600 --schedule deploy/soak-default.toml --out runs/soak-$$(date +%Y%m%d-%H%M%S)
+
+# Long, random property testing of every parser of outside input (the suite runs them derandomized).
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/fuzz tests/netem/test_profile.py tests/wire/test_codec.py
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py

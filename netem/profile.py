@@ -29,7 +29,14 @@ _RATE_UNITS_BIT_S = {
     "bps": 8.0, "kibps": 8 * 1024.0, "kbps": 8e3, "mibps": 8 * 1024.0**2, "mbps": 8e6,
     "gibps": 8 * 1024.0**3, "gbps": 8e9, "tibps": 8 * 1024.0**4, "tbps": 8e12,
 }  # fmt: skip
-_NUMBER = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(.*)$")
+_NUMBER = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(.*)$", re.ASCII)  # ASCII digits only
+
+# Bounds no real experiment reaches and the models below handle without overflow: a time of at most
+# an hour, a rate between 1 bit/s and 1 Tbit/s, an integer (limit, seed, gap, sizes) below 2**62.
+MAX_TIME_MS = 3_600_000.0
+MIN_RATE_BIT_S = 1.0
+MAX_RATE_BIT_S = 1e12
+MAX_INT = 2**62
 
 
 class ProfileError(ValueError):
@@ -181,6 +188,8 @@ def parse_time_ms(token: str, bare_unit_ms: float = 1e-3, signed: bool = False) 
     value = number * scale
     if value < 0 and not signed:
         raise ProfileError(token, "a time cannot be negative")
+    if not abs(value) <= MAX_TIME_MS:  # also NaN
+        raise ProfileError(token, "a time must be at most 1 hour (3600s)")
     return value
 
 
@@ -206,19 +215,26 @@ def parse_rate_bit_s(token: str) -> float:
     value = number * scale
     if value <= 0:
         raise ProfileError(token, "a rate must be positive")
+    if not MIN_RATE_BIT_S <= value <= MAX_RATE_BIT_S:
+        raise ProfileError(token, "a rate must be between 1bit and 1tbit")
     return value
 
 
 def _parse_int(token: str, what: str, signed: bool = False) -> int:
-    if not re.fullmatch(r"[+-]?\d+" if signed else r"\+?\d+", token):
+    if not re.fullmatch(r"[+-]?\d+" if signed else r"\+?\d+", token, re.ASCII):
         raise ProfileError(token, f"{what} takes {'an' if signed else 'a non-negative'} integer")
-    return int(token)
+    value = int(token)
+    if abs(value) >= MAX_INT:
+        raise ProfileError(token, f"{what} must be below 2**62")
+    return value
 
 
 def _parse_float(token: str, what: str) -> float:
     parts = _split_number(token)
     if parts is None or parts[1]:
         raise ProfileError(token, f"{what} takes a number")
+    if not abs(parts[0]) <= 1e12:  # also inf and NaN
+        raise ProfileError(token, f"{what} takes a finite number of at most 1e12")
     return parts[0]
 
 

@@ -1,8 +1,17 @@
 """Suite-wide test policy."""
 
+import os
+
 import pytest
+from hypothesis import settings
 
 from tests.scenarios import sim  # noqa: F401  (the `sim` fixture, for every test package)
+
+# Property tests: derandomized in `make test` so CI cannot pass or fail by luck (a bug they find gets an
+# @example); `make fuzz` loads the random, longer profile.
+settings.register_profile("ci", derandomize=True, database=None, deadline=None, print_blob=True)
+settings.register_profile("fuzz", max_examples=20_000, deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def pytest_collection_modifyitems(items):

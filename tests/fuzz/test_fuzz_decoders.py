@@ -9,13 +9,14 @@
   control API. Its contract is ProfileError (a ValueError naming the token). Inputs: random
   text, and random sequences of netem's own keywords, units and numbers.
 
-Bounded: 2,000 examples per test, no per-example deadline (a busy host must not fail it).
+Bounded: 2,000 examples per test in `make test` (the derandomized `ci` profile of tests/conftest.py),
+more under `make fuzz` (the `fuzz` profile, random); no per-example deadline (a busy host must not fail it).
 """
 
 from __future__ import annotations
 
 import msgpack
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from netem.profile import ProfileError, parse_profile
@@ -23,7 +24,11 @@ from wiremote.nodes.messages import Observation, WheelCommand
 from wiremote.wire.codec import Codec, ProtocolError, decode_body
 
 KEY = b"k" * 32
-FUZZ = settings(max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(
+    max_examples=max(2000, settings.default.max_examples),  # the loaded profile may ask for more
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 
 
 def _decode(data: bytes) -> None:
@@ -128,5 +133,9 @@ WORDS = [
 
 @FUZZ
 @given(st.lists(st.sampled_from(WORDS), max_size=14))
+# Found by this test: infinities parsed, and their canonical text (`infgbit`, `infms`) did not parse back.
+@example(["rate", "1e309"])
+@example(["delay", "1e309"])
+@example(["delay", "10ms", "inf"])
 def test_profile_keyword_soup(words):
     _parse(" ".join(words))

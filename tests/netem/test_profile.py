@@ -164,6 +164,18 @@ INVALID = [
     ("trace /nonexistent/trace.csv", "/nonexistent/trace.csv"),
     ("delay 10ms 1ms distribution empirical /nonexistent.csv", "/nonexistent.csv"),
     ("loss state 60% 30% 5% 10% 50%", "50%"),
+    # Finite-but-huge, infinite and non-ASCII numbers: refused where parsed, not overflowing later.
+    ("delay 1e309", "1e309"),
+    ("delay 1e10s", "1e10s"),
+    ("delay 10ms 1e300ms", "1e300ms"),
+    ("delay 3601s", "3601s"),
+    ("rate 1e-300bit", "1e-300bit"),
+    ("rate 2tbit", "2tbit"),
+    ("slot 1e300ms", "1e300ms"),
+    ("service exp 1e300ms", "1e300ms"),
+    ("limit 99999999999999999999999", "99999999999999999999999"),
+    ("delay \uff15ms", "\uff15ms"),
+    ("limit \u0661\u0660", "\u0661\u0660"),
 ]
 
 
