@@ -1,0 +1,112 @@
+"""examples/robot_minimal.py, a robot written from PROTOCOL.md alone, against the controller and camera.
+
+Real UDP on loopback, as `tests/services/test_realtime.py` runs the services: each process listens on
+127.0.0.1:0 and prints its address. The controller's clock is set 5 s ahead of the host's, which the
+minimal robot uses as it is, so its clock-sync replies must be right for the controller to place its
+statuses in time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from services.run import read_rows
+from wiremote.config import build
+from wiremote.config.schema import resolve
+
+pytestmark = pytest.mark.realtime
+
+ROBOT = Path(__file__).parents[2] / "examples" / "robot_minimal.py"
+CONTROLLER_S = 4.0
+CONTROLLER_OFFSET_S = 5.0
+
+
+def spawn(argv, out: Path, name: str) -> subprocess.Popen:
+    """A process whose stdout is read line by line (the ready line first); stderr to a file."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("WIREMOTE_KEY", None)
+    env.pop("WIREMOTE_KEY_FILE", None)
+    return subprocess.Popen(
+        [sys.executable, *argv],
+        stdout=subprocess.PIPE,
+        stderr=(out / f"{name}.stderr.log").open("w"),
+        stdin=subprocess.DEVNULL,
+        env=env,
+        text=True,
+    )
+
+
+def ready(proc: subprocess.Popen) -> dict[str, str]:
+    """The `key=HOST:PORT` pairs of a ready line."""
+    line = proc.stdout.readline()
+    assert "ready" in line, line
+    return dict(word.split("=", 1) for word in line.split() if "=" in word)
+
+
+def test_minimal_robot_is_driven_by_the_controller(tmp_path):
+    key_file = tmp_path / "wiremote.key"
+    key_file.write_text("5c1e" * 16 + "\n")  # the bytes of the file, stripped: a 64-byte key
+    common = ["--key-file", str(key_file), "--out", str(tmp_path), "--listen", "127.0.0.1:0"]
+    start = ",".join(repr(v) for v in build.path(resolve()).start_pose())
+    procs = []
+    try:
+        camera = spawn(["-m", "wiremote.cli", "camera", *common, "--truth", "127.0.0.1:0",
+                        "--duration", "12"], tmp_path, "camera")  # fmt: skip
+        procs.append(camera)
+        at = ready(camera)
+        robot = spawn([str(ROBOT), "--listen", "127.0.0.1:0", "--key-file", str(key_file), "--duration", "12",
+                       "--truth", at["truth"], "--start", start], tmp_path, "robot")  # fmt: skip
+        procs.append(robot)
+        robot_at = ready(robot)["listen"]
+        controller = spawn(["-m", "wiremote.cli", "controller", *common, "--camera", at["listen"],
+                            "--robot", robot_at, "--duration", str(CONTROLLER_S),
+                            "--set", f"clocks.controller.offset_s={CONTROLLER_OFFSET_S}"],
+                           tmp_path, "controller")  # fmt: skip
+        procs.append(controller)
+        ready(controller)
+        assert controller.wait(timeout=CONTROLLER_S + 5) == 0
+        time.sleep(0.5)  # the controller has gone: the robot's watchdog stops the wheels 200 ms later
+        robot.send_signal(signal.SIGTERM)
+        counts = json.loads(robot.communicate(timeout=5)[0].strip().splitlines()[-1])
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    print(f"minimal robot: {counts}")
+    ticks = CONTROLLER_S / 0.010
+    assert counts["commands_received"] >= 0.5 * ticks  # the stage stream runs at 10 ms once observing
+    assert counts["sync_replies_sent"] >= 8  # the controller's fast phase: 8 samples 50 ms apart
+    assert counts["watchdog_stops"] >= 1
+    assert counts["rejected"] == {"malformed": 0, "auth": 0, "replay": 0, "stale": 0}
+
+    rx = [r for r in read_rows(tmp_path / "controller.rx.csv") if r[1] == "robot"]
+    statuses = [r for r in rx if r[2] == "RobotStatus"]
+    assert len(statuses) >= 0.5 * ticks
+    assert sum(r[2] == "SyncReply" for r in rx) >= 8
+    stats = json.loads((tmp_path / "controller.stats.json").read_text())
+    assert all(n == 0 for n in stats["rejected"].values()), stats
+    # The camera saw the robot through its truth channel and sent the controller what it saw.
+    assert sum(r[2] == "Observation" for r in read_rows(tmp_path / "controller.rx.csv")) >= 30
+
+    clock_rows = read_rows(tmp_path / "controller.ClockSample.csv")
+    samples = [(int(r[2]), int(r[3])) for r in clock_rows if r[1] == "robot"]
+    assert len(samples) >= 8
+    offset_ns = samples[-1][0]
+    # robot − controller: the controller's clock is 5 s ahead of the host's monotonic clock the robot uses.
+    assert abs(offset_ns + CONTROLLER_OFFSET_S * 1e9) < 2e6, offset_ns
+    assert 0 <= min(d for _, d in samples) < 5e6
+    # The robot's AppliedCommands, placed in the controller's clock, say when each command acted.
+    delays_ms = [int(r[2]) * 1e-6 for r in read_rows(tmp_path / "controller.StreamDelay.csv")]
+    print(f"send→act delay: p50 {statistics.median(delays_ms):.2f} ms over {len(delays_ms)} commands")
+    assert len(delays_ms) >= 0.3 * ticks
+    assert 0.0 < statistics.median(delays_ms) < 20.0  # the next 10 ms tick, plus loopback
