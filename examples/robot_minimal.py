@@ -50,6 +50,8 @@ class Robot:
     def __init__(self, key, args):
         self.key, self.epoch, self.args = key, time.time_ns(), args
         self.pose = tuple(float(v) for v in args.start.split(","))
+        if len(self.pose) != 3:
+            raise ValueError(f"--start {args.start}: expected X,Y,THETA")
         self.wheels, self.command, self.last_command_ns = (0.0, 0.0), None, None
         self.streams = {}  # stream -> [epoch, highest seq, bitmap, newest sent_ns]
         self.seq = {"status": 0, "sync_reply": 0}

@@ -3,11 +3,12 @@
 Real UDP on loopback, as `tests/services/test_realtime.py` runs the services: each process listens on
 127.0.0.1:0 and prints its address. The controller's clock is set 5 s ahead of the host's, which the
 minimal robot uses as it is, so its clock-sync replies must be right for the controller to place its
-statuses in time.
+statuses in time. Its decoder is also checked against the wire test vectors, without a network.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -22,8 +23,6 @@ import pytest
 from services.run import read_rows
 from wiremote.config import build
 from wiremote.config.schema import resolve
-
-pytestmark = pytest.mark.realtime
 
 ROBOT = Path(__file__).parents[2] / "examples" / "robot_minimal.py"
 CONTROLLER_S = 4.0
@@ -52,6 +51,39 @@ def ready(proc: subprocess.Popen) -> dict[str, str]:
     return dict(word.split("=", 1) for word in line.split() if "=" in word)
 
 
+def load_robot_module():
+    """examples/robot_minimal.py as a module (it is a script, not part of a package)."""
+    spec = importlib.util.spec_from_file_location("robot_minimal", ROBOT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_minimal_robot_checks_agree_with_the_vectors():
+    # Its own decoder against tests/vectors: what a cut-5 robot receives is accepted, the rest refused
+    # for the codec's reason. It keeps no estimate of the controller's clock, so the age check is not its.
+    module = load_robot_module()
+    vectors = json.loads((ROBOT.parents[1] / "tests" / "vectors" / "vectors.json").read_text())
+    key = bytes.fromhex(vectors["key_hex"])
+    args = module.argparse.Namespace(start="0,0,0")
+    for v in vectors["valid"]:
+        checked = module.Robot(key, args).check(bytes.fromhex(v["datagram_hex"]))
+        if v["receiver"] == "robot" and v["stream"] in ("wheel_command", "sync_request"):
+            assert checked == (v["stream"], v["seq"], v["sent_ns"], list(v["fields"].values())), v["name"]
+        else:
+            assert checked == "malformed", v["name"]  # not for a cut-5 robot
+    refused = {}
+    for v in vectors["rejected"]:
+        robot = module.Robot(key, args)
+        for data in v.get("after_hex", ()):
+            assert not isinstance(robot.check(bytes.fromhex(data)), str)
+        refused[v["name"]] = robot.check(bytes.fromhex(v["datagram_hex"]))
+    assert refused == {v["name"]: v["reason"] for v in vectors["rejected"] if "receiver_clock" not in v} | {
+        "stale_age": ("wheel_command", 12, 2_050_000_000, [250.5, 271.0])
+    }
+
+
+@pytest.mark.realtime
 def test_minimal_robot_is_driven_by_the_controller(tmp_path):
     key_file = tmp_path / "wiremote.key"
     key_file.write_text("5c1e" * 16 + "\n")  # the bytes of the file, stripped: a 64-byte key
