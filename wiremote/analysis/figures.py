@@ -1,6 +1,7 @@
 """The report's figures: matplotlib with the Agg backend (no display), PNG files.
 
-Each function takes loaded data (wiremote.analysis.report) and a file name, and returns the path written.
+Each function takes loaded data (wiremote.runs.reader, with its summary) and a file name, and returns
+the path written.
 """
 
 from __future__ import annotations
@@ -9,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from wiremote.analysis.report import RunData, SweepData, deviation_of
+from wiremote.analysis.summary import deviation_of
+from wiremote.analysis.sweep import mean_ci95
 from wiremote.config import build
-from wiremote.topology import DISPLAY_ORDER
+from wiremote.runs.reader import RunData, SweepData
+from wiremote.topology import DISPLAY_ORDER, FORWARD_OF, WIRELESS_LINK
 
 DPI = 110
 
@@ -87,12 +90,13 @@ def link_delay_figure(run: RunData, path: Path) -> Path:
     plt = _plt()
     fig, (ax_t, ax_c) = plt.subplots(1, 2, figsize=(11, 4.0), gridspec_kw={"width_ratios": [1.6, 1]})
     names = [n for n in DISPLAY_ORDER if n in run.links] + [n for n in run.links if n not in DISPLAY_ORDER]
-    # A reverse direction with the forward's profile adds nothing but clutter: skip unless it differs.
+    # A reverse direction with the forward's profile adds nothing but clutter: skip unless it differs
+    # (the wireless link's reverse, the robot's replies under study, is always shown).
     c = run.config
     shown = [
         n
         for n in names
-        if not (n == "controller_camera" and c.link("controller_camera") == c.link("camera_controller"))
+        if not (n in FORWARD_OF and FORWARD_OF[n] != WIRELESS_LINK and c.link(n) == c.link(FORWARD_OF[n]))
     ]
     for name in shown:
         s = run.links[name]
@@ -186,8 +190,6 @@ def sweep_figure(
     sweep: SweepData, path: Path, metric: str = "deviation_mm.rms", x_key: str | None = None
 ) -> Path:
     """The metric's mean against the swept value, per architecture (and other grid keys), 95% CI band."""
-    from wiremote.analysis.sweep import mean_ci95
-
     plt = _plt()
     keys = sweep.grid_keys
     if x_key is None:

@@ -1,4 +1,10 @@
-"""Turn a finished run into its `--json` object and a printed table."""
+"""The one summary builder: a run (read from its directory or converted from a SimResult) to its
+`--json` object (`result.json`), and that object as a printed table.
+
+Every mode and command goes through `summarise`: `sim` and `sweep` from memory, `run`, `collect`,
+`soak` and `report` from the run directory. Same inputs, same code: a directory's recomputed
+summary equals the one its run wrote, field by field.
+"""
 
 from __future__ import annotations
 
@@ -6,37 +12,94 @@ import numpy as np
 
 from wiremote.analysis import metrics as m
 from wiremote.config import build
+from wiremote.nodes import events as ev
 from wiremote.nodes.pipeline import Placement
+from wiremote.runs.reader import RunData, from_sim
 from wiremote.sim.simulator import SimResult
+from wiremote.topology import NODES, WIRELESS_LINK
+
+_STAGE = list(m.STAGE_NAMES)
 
 
-def sim_summary(result: SimResult) -> dict:
-    c = result.config
+def deviation_of(run: RunData) -> np.ndarray:
+    """Cross-track deviation of the run's true path at every robot tick (mm)."""
+    return m.deviation_series(build.path(run.config), run.truth["x_mm"], run.truth["y_mm"])
+
+
+def summarise(run: RunData) -> dict:
+    """The run's `--json` object.
+
+    Link figures count the datagrams sent in the measured window, less those still in flight
+    when a real-time run stopped (its last second). The sender's period and delay are what the
+    sender measured: the true ones in the simulator, its own clock and clock-synchronised delay
+    estimate in a real-time run; the age of information is in true time."""
+    c = run.config
     placement = Placement.parse(c["placement.architecture"])
-    path = build.path(c)
-    truth = result.truth
-    deviation = m.deviation_series(path, truth["x_mm"], truth["y_mm"])
-    links = {name: m.link_summary(r.sent_ns, r.released_ns, r.dropped) for name, r in result.links.items()}
-    stream = result.links["controller_robot"]
-    kinds = np.asarray(stream.kind)
-    is_stage = np.isin(kinds, list(m.STAGE_NAMES)) if len(kinds) else np.zeros(0, bool)
-    sent = np.asarray(stream.sent_ns, dtype=np.int64)[is_stage]
-    released = np.asarray(stream.released_ns, dtype=np.int64)[is_stage]
-    delivered = released >= 0
-    return {
+    truth = run.truth
+    measured = {name: _measured(run, s) for name, s in run.links.items()}
+    links = {}
+    for name, s in run.links.items():
+        keep = measured[name]
+        if keep is None:
+            sent, released = s.sent_ns, s.released_ns
+        else:
+            sent, released = s.sent_ns[keep], s.released_ns[keep]
+        links[name] = m.link_summary(sent, released, s.dropped)
+    sender = m.sender_summary(c["sender.strategy"], [], []) | m.age_summary([], [])
+    stream = run.links.get(WIRELESS_LINK)
+    if stream is not None:
+        is_stage = np.isin(stream.kind, _STAGE) if len(stream.kind) else np.zeros(0, bool)
+        if measured[WIRELESS_LINK] is not None:
+            is_stage &= measured[WIRELESS_LINK]
+        sent, released = stream.sent_ns[is_stage], stream.released_ns[is_stage]
+        if run.sender_estimate is None:
+            delivered = released >= 0
+            delay_ms = (released[delivered] - sent[delivered]) * 1e-6
+            own_sent = sent
+        else:
+            own_sent = run.sender_estimate.sent_ns[is_stage]
+            estimate = run.sender_estimate.delay_ms[is_stage]
+            delay_ms = estimate[~np.isnan(estimate)]
+        sender = m.sender_summary(c["sender.strategy"], own_sent, delay_ms) | m.age_summary(sent, released)
+    summary = {
         "architecture": placement.name,
         "cut": placement.cut,
         "seed": c["seed"],
         "duration_s": c["duration_s"],
-        "wall_s": result.wall_s,
-        "mode": "sim",
-        "deviation_mm": m.deviation_summary(truth["t_s"], deviation, c["warmup_s"]),
+        "wall_s": run.wall_s,
+        "mode": run.mode,
+        "deviation_mm": m.deviation_summary(truth["t_s"], deviation_of(run), c["warmup_s"]),
         "links": links,
-        "sender": m.sender_summary(c["sender.strategy"], sent, (released[delivered] - sent[delivered]) * 1e-6)
-        | m.age_summary(sent, released),
-        "robot": m.robot_summary(result.events["robot"]),
-        "rejected": m.rejected_summary(result.events),
+        "sender": sender,
+        "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
+        "rejected": m.rejected_summary({node: run.events(node, ev.Rejected) for node in NODES}),
     }
+    if run.mode != "sim" and run.directory is not None:
+        summary["run_dir"] = str(run.directory)
+    for fact in ("measured_s", "interrupted"):
+        if run.facts.get(fact) is not None:
+            summary[fact] = run.facts[fact]
+    return summary
+
+
+def _measured(run: RunData, s) -> np.ndarray | None:
+    """Which datagrams a link's figures count; None: all of them."""
+    if run.end_ns is None:
+        return None
+    return s.sent_ns <= run.end_ns - run.in_flight_ns
+
+
+def _windowed(run: RunData, node: str, kind: type) -> list:
+    events = run.events(node, kind)
+    if run.end_ns is None or not events:
+        return events
+    inside = run.in_window(node, [e.t_ns for e in events])
+    return [e for e, ok in zip(events, inside.tolist(), strict=True) if ok]
+
+
+def sim_summary(result: SimResult) -> dict:
+    """The `--json` object of a simulated run, from memory (`wiremote sim`, each run of a sweep)."""
+    return summarise(from_sim(result))
 
 
 def format_table(summary: dict) -> str:

@@ -115,11 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_sim)
     _register_services(subparsers)
     register_netem_commands(subparsers)
-    from wiremote.analysis import report as reporting
-    from wiremote.analysis import sweep
+    from wiremote.cli import report, sweep
 
     sweep.register(subparsers)
-    reporting.register(subparsers, add_run_options)
+    report.register(subparsers, add_run_options)
     return parser
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import tomli_w
 
+from wiremote.runs import layout
 from wiremote.sim.simulator import SimResult
 
 
@@ -61,29 +62,54 @@ def _cell(value) -> str:
 
 
 def write_events(directory: Path, node: str, events: list) -> None:
+    """A node's events, one CSV per event type (`<node>.<Event>.csv`)."""
     by_type: dict[type, list] = {}
     for event in events:
         by_type.setdefault(type(event), []).append(event)
     for kind, rows in by_type.items():
-        with CsvLog(directory / f"{node}.{kind.__name__}.csv", kind._fields, flush_rows=4096) as log:
+        with CsvLog(directory / layout.node_file(node, kind.__name__), kind._fields, flush_rows=4096) as log:
             for row in rows:
                 log.write(row)
 
 
+def write_facts(directory: str | Path, fresh: bool = False, **facts) -> dict:
+    """Add facts about the run to its run.json (created if missing, or `fresh`: replaced, for a new
+    run in a directory used before); the facts now recorded."""
+    path = Path(directory) / layout.RUN_FACTS
+    recorded = json.loads(path.read_text()) if path.exists() and not fresh else {}
+    recorded.update(facts)
+    # Whole file at once, renamed into place: a kill leaves the old facts or the new, never half.
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(recorded, indent=2) + "\n")
+    os.replace(tmp, path)
+    return recorded
+
+
+def write_result(directory: str | Path, summary: dict) -> None:
+    """The run's summary, the `--json` object, as result.json."""
+    (Path(directory) / layout.RESULT).write_text(json.dumps(summary, indent=2) + "\n")
+
+
 def write_sim_run(out: str | Path, result: SimResult, summary: dict) -> Path:
+    """A simulated run's directory: config, ground truth, events, datagrams, facts and summary."""
     directory = Path(out)
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / "config.toml").write_text(tomli_w.dumps(result.config.as_tree()))
+    (directory / layout.CONFIG).write_text(tomli_w.dumps(result.config.as_tree()))
     truth = result.truth
-    columns = tuple(truth)
-    with CsvLog(directory / "ground_truth.csv", columns, flush_rows=4096) as log:
+    columns = layout.SIM_TRUTH_COLUMNS
+    with CsvLog(directory / layout.GROUND_TRUTH, columns, flush_rows=4096) as log:
         for row in zip(*(truth[c].tolist() for c in columns), strict=True):
             log.write(row)
     for node, events in result.events.items():
         write_events(directory, node, events)
-    with CsvLog(directory / "links.csv", ("link", "kind", "sent_ns", "released_ns"), flush_rows=4096) as log:
+    with CsvLog(directory / layout.LINKS, layout.LINKS_COLUMNS, flush_rows=4096) as log:
         for name, record in result.links.items():
             for kind, sent, released in zip(record.kind, record.sent_ns, record.released_ns, strict=True):
                 log.write((name, kind, sent, released))
-    (directory / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    with CsvLog(directory / layout.LINK_DROPS, layout.LINK_DROPS_COLUMNS) as log:
+        for name, record in result.links.items():
+            for reason, count in record.dropped.items():
+                log.write((name, reason, count))
+    write_facts(directory, fresh=True, mode="sim", wall_s=result.wall_s)
+    write_result(directory, summary)
     return directory

@@ -1,0 +1,107 @@
+"""`wiremote report RUN_DIR…`: the metrics table and figures of run and sweep directories."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from wiremote.analysis.report import (
+    ReportError,
+    RunData,
+    SweepData,
+    load,
+    make_figures,
+    sweep_cells,
+    sweep_figures,
+)
+from wiremote.analysis.summary import format_table
+from wiremote.analysis.sweep import format_cells
+
+
+def register(subparsers, add_run_options) -> None:
+    """The `report` command."""
+    p = subparsers.add_parser(
+        "report",
+        help="metrics table and plots of run or sweep directories",
+        description="For each run directory (from `wiremote sim --out`, `wiremote run` or `wiremote soak`): "
+        "print its metrics (result.json, or recomputed from the CSVs when it is missing, with --recompute, "
+        "or when --config/--set change the run's config) and write path.png, deviation.png, link_delay.png "
+        "and wheels.png into it; with several, also overlay_path.png and overlay_deviation.png (into --out, "
+        "else the first directory). For a sweep directory (results.csv): per-cell mean and 95% CI, and each "
+        "metric against each swept value, one line per architecture, with confidence bands.",
+    )
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run or sweep directories")
+    add_run_options(p)
+    p.add_argument(
+        "--metric",
+        dest="metrics",
+        action="append",
+        metavar="NAME",
+        help="sweeps: column to summarise and plot (default deviation_mm.rms); repeatable",
+    )
+    p.add_argument(
+        "--x",
+        dest="x_keys",
+        action="append",
+        metavar="KEY",
+        help="sweeps: grid key on the x axis (default: each one but placement.architecture); repeatable",
+    )
+    p.add_argument("--no-plots", action="store_true", help="print the metrics only")
+    p.add_argument(
+        "--recompute",
+        action="store_true",
+        help="recompute the metrics from the run's CSVs even where result.json is there",
+    )
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    """Print the metrics of each directory and write its figures; 2 for a bad directory."""
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
+    if args.duration is not None:
+        overrides.append(f"duration_s={args.duration}")
+    metrics = args.metrics or ["deviation_mm.rms"]
+    try:
+        loaded = [load(d, overrides, args.config, recompute=args.recompute) for d in args.run_dirs]
+    except ReportError as e:
+        print(f"wiremote report: {e}", file=sys.stderr)
+        return 2
+    runs = [x for x in loaded if isinstance(x, RunData)]
+    sweeps = [x for x in loaded if isinstance(x, SweepData)]
+    out = Path(args.out) if args.out else None
+    figures: list[Path] = []
+    if not args.no_plots:
+        if runs:
+            figures += make_figures(runs, out)
+        try:
+            for s in sweeps:
+                figures += sweep_figures(s, metrics, out if len(sweeps) == 1 else None, args.x_keys)
+        except ReportError as e:
+            print(f"wiremote report: {e}", file=sys.stderr)
+            return 2
+    result = {"runs": {}, "figures": [str(f) for f in figures]}
+    for run in runs:
+        result["runs"][str(run.directory)] = run.summary | {"summary_source": run.summary_source}
+    for s in sweeps:
+        result["runs"][str(s.directory)] = {
+            "mode": "sweep",
+            "runs": len(s.rows),
+            "cells": sweep_cells(s, metrics),
+        }
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    for run in runs:
+        print(f"== {run.directory} ({run.summary_source})")
+        summary = dict(run.summary)
+        summary["wall_s"] = summary.get("wall_s") or 0.0
+        print(format_table(summary))
+    for s in sweeps:
+        print(f"== {s.directory} (sweep, {len(s.rows)} runs)")
+        print(format_cells(result["runs"][str(s.directory)]["cells"]))
+    for f in figures:
+        print(f"figure             {f}")
+    return 0

@@ -1,0 +1,114 @@
+"""`wiremote sweep`: a grid of simulated runs in parallel (the logic is wiremote.analysis.sweep)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from wiremote.analysis.sweep import DEFAULT_METRICS, RESULTS, SweepError, format_cells, parse_grid, run_sweep
+
+
+def register(subparsers) -> None:
+    """The `sweep` command."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="a grid of simulated runs in parallel, with a progress bar",
+        description="Simulate every combination of the --grid values, --repeats times each (seeds derived "
+        "from --seed), in parallel processes or on a Dask cluster (--scheduler). One row per run goes to "
+        "OUT/results.csv as soon as it finishes (the grid values, the seed and every metric of "
+        "`wiremote sim --json`, flattened with dotted names); a rerun with the same --out skips the runs "
+        "already there. Prints the mean and 95% confidence interval (Student's t) of each cell.",
+    )
+    p.add_argument(
+        "--grid",
+        dest="grids",
+        action="append",
+        default=[],
+        metavar="KEY=V1,V2,…",
+        help="values of one config key, comma-separated TOML literals (else strings), or a TOML list "
+        'for values with commas: \'links.controller_robot=["delay 5ms", "delay 50ms 40ms"]\'; repeatable',
+    )
+    p.add_argument("--repeats", type=int, default=3, metavar="N", help="runs per cell (default 3)")
+    p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="base override; repeatable",
+    )
+    p.add_argument("--seed", type=int, help="base seed the runs' seeds are derived from")
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="length of each run")
+    p.add_argument("--jobs", type=int, metavar="J", help="parallel processes (default: one per CPU)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on this Dask distributed scheduler (tcp://host:8786) instead; needs wiremote[cluster]",
+    )
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="run r of every cell gets the same seed (common random numbers, for comparing cells)",
+    )
+    p.add_argument(
+        "--metric",
+        dest="metrics",
+        action="append",
+        metavar="NAME",
+        help=f"column to summarise per cell, dotted (default {', '.join(DEFAULT_METRICS)}); repeatable",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="sweep directory (results.csv, sweep.json)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: when stderr is a terminal)",
+    )
+    p.set_defaults(func=cmd_sweep)
+
+
+def cmd_sweep(args) -> int:
+    """Run (or resume) a sweep and print its cells; 2 for a bad grid or option."""
+    try:
+        grids = [parse_grid(g) for g in args.grids]
+        if args.jobs is not None and args.jobs < 1:
+            raise SweepError(f"--jobs {args.jobs}: expected at least 1")
+        outcome = run_sweep(
+            grids,
+            args.repeats,
+            args.out,
+            config_file=args.config,
+            overrides=args.overrides,
+            seed=args.seed,
+            duration_s=args.duration,
+            jobs=args.jobs,
+            scheduler=args.scheduler,
+            paired=args.paired,
+            metrics=args.metrics or DEFAULT_METRICS,
+            progress=args.progress,
+        )
+    except SweepError as e:
+        print(f"wiremote sweep: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "out": str(outcome.out),
+                    "executed": outcome.executed,
+                    "skipped": outcome.skipped,
+                    "wall_s": outcome.wall_s,
+                    "cells": outcome.cells,
+                }
+            )
+        )
+    else:
+        print(format_cells(outcome.cells))
+        print(
+            f"ran {outcome.executed}, skipped {outcome.skipped} already in {outcome.out / RESULTS} "
+            f"({outcome.wall_s:.1f} s)"
+        )
+    return 0

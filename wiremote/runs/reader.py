@@ -1,0 +1,518 @@
+"""The one reader of run directories — simulated (`wiremote sim --out`), real-time (`wiremote run`,
+`collect`, `soak`) — and of sweep directories.
+
+Everything here reads the files a run leaves behind (wiremote.runs.layout), nothing else, so a
+run made on another machine or killed half-way reads the same. CSV columns are found by their
+header name. A torn last line (no newline: the writer was killed mid-line) is left out; a missing
+file is an empty table; anything else that is not what the writer writes — a short row in the
+middle, a cell that is not a number — raises one RunDirectoryError naming the file, the line and
+the column.
+
+Times in a RunData are true times from the run's start: the simulator's virtual time, or for a
+real-time run the host's monotonic clock from the start (`go_ns` in run.json). Each datagram sent
+is matched with its first arrival by (stream, seq) — and the sender's timestamp, which tells a
+restarted sender's incarnations apart — and every node's clock is turned into true time with the
+offset and drift the run injected into it (`build.clock_spec`).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from wiremote.config import build
+from wiremote.config.schema import Config, ConfigError, resolve
+from wiremote.nodes import events as ev
+from wiremote.runs import layout
+from wiremote.sim.simulator import SimResult
+from wiremote.topology import LINK_OF, LINKS, NODES, WIRELESS_LINK
+
+__all__ = [
+    "IN_FLIGHT_NS",
+    "LinkSeries",
+    "RunData",
+    "RunDirectoryError",
+    "StreamEstimate",
+    "SweepData",
+    "Table",
+    "closed_loop_window",
+    "from_sim",
+    "is_sweep",
+    "read_run",
+    "read_sweep",
+    "read_table",
+    "to_true_ns",
+]
+
+# A real-time run stops with datagrams still in flight: those sent in its last second are left
+# out of the link and sender figures (an arrival after the stop was never logged).
+IN_FLIGHT_NS = 1_000_000_000
+
+
+class RunDirectoryError(ValueError):
+    """Not a run directory, or one whose files are not what a run writes; one line, for the user."""
+
+
+# --- tables ---------------------------------------------------------------------------------------
+
+
+class Table:
+    """One CSV file: its header and its rows of text cells; columns are taken by name."""
+
+    def __init__(self, path: Path, columns: tuple[str, ...], rows: list[list[str]], first_line: int = 2):
+        self.path = path
+        self.columns = columns
+        self.rows = rows
+        self._first_line = first_line  # the file line of rows[0], for error messages
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.columns
+
+    def cells(self, name: str) -> list[str]:
+        """The text of one column."""
+        try:
+            i = self.columns.index(name)
+        except ValueError:
+            raise RunDirectoryError(f"{self.path}: no column {name!r} (has {', '.join(self.columns)})") from None
+        return [r[i] for r in self.rows]
+
+    def column(self, name: str, kind: type = str) -> np.ndarray:
+        """One column as an array of `kind` (int → int64, float → float64, str → text)."""
+        cells = self.cells(name)
+        if kind is str:
+            return np.array(cells, dtype=str)
+        try:
+            values = [kind(c) for c in cells]
+        except ValueError:
+            line, bad = next((n, c) for n, c in enumerate(cells) if not _parses(kind, c))
+            raise RunDirectoryError(
+                f"{self.path}: line {line + self._first_line}, column {name}: "
+                f"not {'an integer' if kind is int else 'a number'}: {bad!r}"
+            ) from None
+        return np.array(values, dtype=np.int64 if kind is int else np.float64)
+
+    def extend(self, other: Table) -> None:
+        """Append another file's rows (a restarted node's earlier incarnation); same header."""
+        if other.columns != self.columns and other.rows:
+            raise RunDirectoryError(f"{other.path}: header differs from {self.path}'s")
+        self.rows += other.rows
+
+
+def _parses(kind: type, cell: str) -> bool:
+    try:
+        kind(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def read_table(path: str | Path, columns: tuple[str, ...] = ()) -> Table:
+    """The table in a CSV file. Missing: empty, with `columns`. Those `columns` must all be there."""
+    path = Path(path)
+    if not path.exists():
+        return Table(path, tuple(columns), [])
+    try:
+        text = path.read_bytes().decode()
+    except (OSError, UnicodeDecodeError) as e:
+        raise RunDirectoryError(f"{path}: unreadable ({e})") from None
+    if text and not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]  # a torn last line: the writer died mid-line
+    try:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as e:
+        raise RunDirectoryError(f"{path}: not CSV ({e})") from None
+    if not rows:
+        return Table(path, tuple(columns), [])
+    header = tuple(rows[0])
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise RunDirectoryError(f"{path}: no column {missing[0]!r} (has {', '.join(header)})")
+    for n, row in enumerate(rows[1:]):
+        if len(row) != len(header):
+            raise RunDirectoryError(f"{path}: line {n + 2}: {len(row)} cells, the header has {len(header)}")
+    return Table(path, header, rows[1:])
+
+
+def _events_of(table: Table, kind: type) -> list:
+    """The rows of a node's event table as the node's own records (wiremote.nodes.events)."""
+    if not table.rows:
+        return []
+    hints = typing.get_type_hints(kind)
+    columns = [table.column(f, hints[f]).tolist() for f in kind._fields]
+    return [kind(*values) for values in zip(*columns, strict=True)]
+
+
+# --- what a run is, in memory -----------------------------------------------------------------------
+
+
+@dataclass
+class LinkSeries:
+    """The datagrams offered to one directed link, in the order sent."""
+
+    kind: np.ndarray  # message type of each datagram
+    sent_ns: np.ndarray  # true send time, ns from the run's start (int64)
+    released_ns: np.ndarray  # true arrival (release) time, ns from the run's start; −1: lost
+    dropped: dict[str, int] = field(default_factory=dict)  # the link's drops by reason (simulated)
+
+    @property
+    def sent_s(self) -> np.ndarray:
+        """True send time, s from the run's start."""
+        return self.sent_ns * 1e-9
+
+    @property
+    def delay_ms(self) -> np.ndarray:
+        """True one-way delay of each datagram; NaN: lost."""
+        return np.where(self.released_ns >= 0, (self.released_ns - self.sent_ns) * 1e-6, np.nan)
+
+
+@dataclass
+class StreamEstimate:
+    """The wireless stream as its sender measured it, per datagram of the wireless link's LinkSeries:
+    the send time in the sender's own clock, and the one-way delay through the sender's
+    clock-synchronised estimate of the receiver's clock (NaN: lost, or no clock sample yet)."""
+
+    sent_ns: np.ndarray  # the sender's clock
+    delay_ms: np.ndarray
+
+
+@dataclass(eq=False)
+class RunData:
+    """One run, read from its directory or converted from a SimResult: what the summary and the
+    figures need, in true time from the run's start."""
+
+    directory: Path | None
+    mode: str  # sim | realtime | soak
+    config: Config
+    truth: dict[str, np.ndarray]  # per robot tick: t_s, x_mm, y_mm, theta_rad, cmd_*/actual wheel speeds
+    links: dict[str, LinkSeries]
+    facts: dict = field(default_factory=dict)  # run.json: wall_s, go_ns, end_ns, interrupted, …
+    sender_estimate: StreamEstimate | None = None  # None: the true delays are the sender's (simulated)
+    end_ns: int | None = None  # the measured window's end from the start; None: everything (simulated)
+    in_flight_ns: int = 0  # datagrams sent this close to end_ns are left out of link figures
+    event_lists: dict[str, list] | None = None  # in memory: node → its events, in its clock
+    event_reader: Callable[[str, type], list] | None = None  # else read from the directory on demand
+    summary: dict | None = None  # result.json or recomputed (set by wiremote.analysis)
+    summary_source: str = ""
+    label: str = ""
+    _event_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def wall_s(self) -> float | None:
+        """How long the run took on the wall clock, if it was recorded."""
+        return self.facts.get("wall_s")
+
+    def events(self, node: str, kind: type) -> list:
+        """A node's events of one type (wiremote.nodes.events), in order, times in its clock."""
+        if self.event_lists is not None:
+            return [e for e in self.event_lists.get(node, ()) if type(e) is kind]
+        key = (node, kind)
+        if key not in self._event_cache:
+            self._event_cache[key] = self.event_reader(node, kind) if self.event_reader else []
+        return self._event_cache[key]
+
+    def true_ns(self, node: str, local_ns) -> np.ndarray:
+        """A node's clock readings as true times, ns from the run's start."""
+        return to_true_ns(self.config, node, local_ns) - int(self.facts.get("go_ns", 0))
+
+    def in_window(self, node: str, local_ns) -> np.ndarray:
+        """Which of a node's clock readings fall inside the measured window (all, when simulated)."""
+        local = np.asarray(local_ns, dtype=np.int64)
+        if self.end_ns is None:
+            return np.ones(len(local), dtype=bool)
+        t = self.true_ns(node, local)
+        return (t >= 0) & (t <= self.end_ns)
+
+    @cached_property
+    def slip(self) -> dict[str, np.ndarray] | None:
+        """The learned slip model (SlipLearned events of the node that learns it), times in true s."""
+        return self._slip[0]
+
+    @cached_property
+    def slip_node(self) -> str | None:
+        """Which node learned the slip model."""
+        return self._slip[1]
+
+    @cached_property
+    def _slip(self) -> tuple[dict | None, str | None]:
+        for node in ("controller", "robot"):
+            learned = self.events(node, ev.SlipLearned)
+            if learned:
+                cols = {f: np.array([getattr(e, f) for e in learned]) for f in ev.SlipLearned._fields}
+                cols["t_s"] = self.true_ns(node, cols.pop("t_ns")) * 1e-9
+                return cols, node
+        return None, None
+
+
+def to_true_ns(config: Config, node: str, local_ns) -> np.ndarray:
+    """A node's clock readings as true times (int64 ns): the inverse of the clock the run injected."""
+    spec = build.clock_spec(config, node)
+    local = np.asarray(local_ns, dtype=np.float64)
+    return ((local - spec.offset_s * 1e9) / (1.0 + spec.drift_ppm * 1e-6)).astype(np.int64)
+
+
+def from_sim(result: SimResult) -> RunData:
+    """A simulated run as the reader would return it from its directory, without the files."""
+    links = {
+        name: LinkSeries(
+            np.asarray(r.kind), np.asarray(r.sent_ns, np.int64), np.asarray(r.released_ns, np.int64), r.dropped
+        )
+        for name, r in result.links.items()
+    }
+    return RunData(
+        None,
+        "sim",
+        result.config,
+        result.truth,
+        links,
+        facts={"mode": "sim", "wall_s": result.wall_s},
+        event_lists=result.events,
+    )
+
+
+# --- reading a run directory ------------------------------------------------------------------------
+
+
+def read_run(directory: str | Path, config: Config | None = None) -> RunData:
+    """The run in a directory; `config` replaces its config.toml (to recompute with other settings)."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise RunDirectoryError(f"{directory}: not a directory")
+    if config is None:
+        path = directory / layout.CONFIG
+        if not path.exists():
+            raise RunDirectoryError(f"{directory}: no {layout.CONFIG} (not a run directory)")
+        try:
+            config = resolve(path, [])
+        except ConfigError as e:
+            raise RunDirectoryError(f"{path}: {e}") from None
+    truth_path = next(
+        (directory / n for n in (layout.GROUND_TRUTH, layout.OLD_GROUND_TRUTH) if (directory / n).exists()), None
+    )
+    if truth_path is None:
+        raise RunDirectoryError(f"{directory}: no {layout.GROUND_TRUTH} (not a run directory)")
+    facts = read_facts(directory)
+    truth = read_table(truth_path)
+    if "t_ns" in truth:
+        return _read_realtime(directory, config, facts, truth)
+    return _read_sim(directory, config, facts, truth)
+
+
+def read_facts(directory: Path) -> dict:
+    """run.json; a missing one, or one torn by a kill while it was written, has no facts."""
+    path = Path(directory) / layout.RUN_FACTS
+    if not path.exists():
+        return {}
+    try:
+        facts = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    if not isinstance(facts, dict):
+        raise RunDirectoryError(f"{path}: not a JSON object")
+    return facts
+
+
+def node_table(directory: Path, node: str, table: str, columns: tuple[str, ...] = ()) -> Table:
+    """A node's table across all its incarnations (a restarted service's earlier files), oldest first."""
+    dirs = sorted(
+        (directory / layout.INCARNATIONS).glob(f"{node}.*"), key=lambda p: _incarnation_number(p)
+    )
+    merged = read_table(directory / layout.node_file(node, table), columns)
+    earlier = [read_table(d / layout.node_file(node, table), merged.columns) for d in dirs]
+    if not earlier:
+        return merged
+    out = Table(merged.path, merged.columns, [])
+    for t in [*earlier, merged]:
+        out.extend(t)
+    return out
+
+
+def _incarnation_number(path: Path) -> int:
+    try:
+        return int(path.name.rsplit(".", 1)[1])
+    except (IndexError, ValueError):
+        raise RunDirectoryError(f"{path}: not an incarnation directory (<node>.<n>)") from None
+
+
+def _event_reader(directory: Path) -> Callable[[str, type], list]:
+    def read(node: str, kind: type) -> list:
+        return _events_of(node_table(directory, node, kind.__name__, kind._fields), kind)
+
+    return read
+
+
+def _read_sim(directory: Path, config: Config, facts: dict, truth_table: Table) -> RunData:
+    truth = {c: truth_table.column(c, float) for c in truth_table.columns}
+    if "t_s" not in truth:
+        raise RunDirectoryError(f"{truth_table.path}: no column 't_s' or 't_ns'")
+    table = read_table(directory / layout.LINKS, layout.LINKS_COLUMNS)
+    names, kinds = table.column("link"), table.column("kind")
+    sent, released = table.column("sent_ns", int), table.column("released_ns", int)
+    drops_path = directory / layout.LINK_DROPS
+    drops = read_table(drops_path, layout.LINK_DROPS_COLUMNS)
+    counts = drops.column("count", int).tolist()
+    dropped: dict[str, dict[str, int]] = {}
+    for link, reason, count in zip(drops.cells("link"), drops.cells("reason"), counts, strict=True):
+        dropped.setdefault(link, {})[reason] = count
+    links = {}
+    for link in LINKS:
+        sel = names == link
+        series = LinkSeries(kinds[sel], sent[sel], released[sel], dropped.get(link, {}))
+        if not drops_path.exists():  # written before drop reasons were: only that they were lost
+            lost = int((series.released_ns < 0).sum())
+            series.dropped = {"lost": lost} if lost else {}
+        links[link] = series
+    return RunData(
+        directory,
+        facts.get("mode", "sim"),
+        config,
+        truth,
+        links,
+        facts=facts,
+        event_reader=_event_reader(directory),
+    )
+
+
+def closed_loop_window(directory: Path, config: Config) -> tuple[int, int]:
+    """(go_ns, end_ns) in true time while every node was sending (the latest first datagram to the
+    earliest last), at most duration_s long: the measured window of services run separately."""
+    firsts, lasts = [], []
+    for node in NODES:
+        sent = node_table(directory, node, layout.TX, layout.TX_COLUMNS).column("sent_ns", int)
+        if not len(sent):
+            raise RunDirectoryError(f"{node} sent nothing: see its log")
+        true = to_true_ns(config, node, sent[[0, -1]])
+        firsts.append(int(true[0]))
+        lasts.append(int(true[1]))
+    go, end = max(firsts), min(lasts)
+    if end <= go:
+        raise RunDirectoryError("the three nodes never ran at the same time")
+    return go, min(end, go + int(config["duration_s"] * 1e9))
+
+
+def _window(directory: Path, config: Config, facts: dict, t_ns: np.ndarray) -> tuple[int, int]:
+    if "go_ns" in facts and "end_ns" in facts:
+        return int(facts["go_ns"]), int(facts["end_ns"])
+    try:
+        return closed_loop_window(directory, config)
+    except RunDirectoryError:
+        if not len(t_ns):
+            raise RunDirectoryError(f"{directory}: no ground truth and no datagrams: nothing ran") from None
+        return int(facts.get("go_ns", t_ns[0])), int(t_ns[-1])
+
+
+def _read_realtime(directory: Path, config: Config, facts: dict, truth_table: Table) -> RunData:
+    t_ns = truth_table.column("t_ns", int)
+    go, end = _window(directory, config, facts, t_ns)
+    facts = {**facts, "go_ns": go, "end_ns": end}
+    keep = (t_ns >= go) & (t_ns <= end)
+    truth = {c: truth_table.column(c, float)[keep] for c in layout.POSE_COLUMNS}
+    truth["t_s"] = (t_ns[keep] - go) * 1e-9
+    for c in ("local_ns", "lateness_ns"):
+        if c in truth_table:
+            truth[c] = truth_table.column(c, int)[keep]
+
+    tx = {n: node_table(directory, n, layout.TX, layout.TX_COLUMNS) for n in NODES}
+    rx = {n: node_table(directory, n, layout.RX, layout.RX_COLUMNS) for n in NODES}
+    links: dict[str, LinkSeries] = {}
+    estimate = None
+    for (sender, receiver), link in LINK_OF.items():
+        sel = tx[sender].column("peer") == receiver
+        kind = tx[sender].column("stream")[sel]
+        sent_local = tx[sender].column("sent_ns", int)[sel]
+        keys = zip(kind.tolist(), tx[sender].column("seq", int)[sel].tolist(), sent_local.tolist(), strict=True)
+        got = rx[receiver]
+        from_sender = got.column("sender") == sender
+        arrived: dict[tuple, int] = {}
+        for key, t in zip(
+            zip(
+                got.column("stream")[from_sender].tolist(),
+                got.column("seq", int)[from_sender].tolist(),
+                got.column("sent_ns", int)[from_sender].tolist(),
+                strict=True,
+            ),
+            got.column("t_ns", int)[from_sender].tolist(),
+            strict=True,
+        ):
+            arrived.setdefault(key, t)  # a duplicate's later copy does not count
+        rx_local = np.array([arrived.get(k, -1) for k in keys], dtype=np.int64)
+        sent = to_true_ns(config, sender, sent_local) - go
+        released = np.where(rx_local >= 0, to_true_ns(config, receiver, rx_local) - go, -1)
+        inside = (sent >= 0) & (sent <= end - go)
+        links[link] = LinkSeries(kind[inside], sent[inside], released[inside])
+        if link == WIRELESS_LINK:
+            estimate = _estimate(directory, sender, receiver, sent_local[inside], rx_local[inside])
+    mode = facts.get("mode") or ("soak" if (directory / layout.SOAK_REPORT).exists() else "realtime")
+    return RunData(
+        directory,
+        mode,
+        config,
+        truth,
+        links,
+        facts=facts,
+        sender_estimate=estimate,
+        end_ns=end - go,
+        in_flight_ns=IN_FLIGHT_NS,
+        event_reader=_event_reader(directory),
+    )
+
+
+def _estimate(directory: Path, sender: str, receiver: str, sent_local, rx_local) -> StreamEstimate:
+    """Each arrival put into the sender's clock with the sender's latest sample of the receiver's
+    clock at the send (its ClockSample log): the delay a deployment on separate hosts measures."""
+    samples = node_table(directory, sender, "ClockSample", ev.ClockSample._fields)
+    of_peer = samples.column("peer") == receiver
+    sample_t = samples.column("t_ns", int)[of_peer]
+    sample_offset = samples.column("offset_ns", int)[of_peer]
+    delay_ms = np.full(len(sent_local), np.nan)
+    ok = rx_local >= 0
+    if len(sample_t) and ok.any():
+        i = np.clip(np.searchsorted(sample_t, sent_local[ok], side="right") - 1, 0, len(sample_t) - 1)
+        delay_ms[ok] = ((rx_local[ok] - sample_offset[i]) - sent_local[ok]) * 1e-6
+    return StreamEstimate(sent_local, delay_ms)
+
+
+# --- sweep directories ------------------------------------------------------------------------------
+
+
+@dataclass
+class SweepData:
+    """A sweep directory: its metadata (sweep.json) and one row of text cells per run (results.csv)."""
+
+    directory: Path
+    meta: dict
+    columns: list[str]
+    rows: list[dict[str, str]] = field(default_factory=list)
+
+    @property
+    def grid_keys(self) -> list[str]:
+        """The swept config keys, in the order of the grid."""
+        return list(self.meta.get("grid", {})) or [c[5:] for c in self.columns if c.startswith("grid.")]
+
+
+def is_sweep(directory: str | Path) -> bool:
+    """Whether a directory is a sweep's (it has results.csv)."""
+    return (Path(directory) / layout.SWEEP_RESULTS).exists()
+
+
+def read_sweep(directory: str | Path) -> SweepData:
+    """The sweep in a directory."""
+    directory = Path(directory)
+    meta_path = directory / layout.SWEEP_META
+    try:
+        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunDirectoryError(f"{meta_path}: not JSON ({e})") from None
+    table = read_table(directory / layout.SWEEP_RESULTS)
+    rows = [dict(zip(table.columns, r, strict=True)) for r in table.rows]
+    return SweepData(directory, meta, list(table.columns), rows)
