@@ -21,9 +21,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from netem.scheduler import lower_timer_slack  # noqa: E402
-from services.run import System, read_rows, realtime_summary  # noqa: E402
+from services.run import System, realtime_summary  # noqa: E402
 from wiremote.config.schema import resolve  # noqa: E402
 from wiremote.nodes.clock import ClockSpec  # noqa: E402
+from wiremote.runs.reader import read_table  # noqa: E402
 
 DURATION_S = 20.0
 OVERRIDES = [
@@ -78,9 +79,9 @@ def main() -> int:
         sync = {}
         for peer in ("camera", "robot"):
             rows = [
-                (int(r[0]), int(r[2]))
-                for r in read_rows(system.out / "controller.ClockSample.csv")
-                if r[1] == peer
+                (int(r["t_ns"]), int(r["offset_ns"]))
+                for r in read_table(system.out / "controller.ClockSample.csv").dicts()
+                if r["peer"] == peer
             ]
             errors = []
             for t_local, estimate in rows:

@@ -39,6 +39,8 @@ from netem.proxy import Address, RateLimitedLog
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.nodes.clock import ClockSpec
+from wiremote.runs import layout
+from wiremote.runs.layout import RX_COLUMNS, TX_COLUMNS
 from wiremote.runs.writer import CsvLog
 from wiremote.wire.codec import Codec, ProtocolError
 from wiremote.wire.keys import KeyMissing, load_key
@@ -85,13 +87,15 @@ class RunLogs:
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
 
-    def write(self, table: str, columns: tuple[str, ...], row) -> None:
+    def write(self, table: str, columns: tuple[str, ...], row, file_name: str | None = None) -> None:
+        """One row of the node's table (`<node>.<table>.csv`, or `file_name` in the run directory)."""
         if self.directory is None:
             return
         with self.lock:
             csv = self._logs.get(table)
             if csv is None:
-                csv = self._logs[table] = CsvLog(self.directory / f"{self.node}.{table}.csv", columns, 4096)
+                path = self.directory / (file_name or layout.node_file(self.node, table))
+                csv = self._logs[table] = CsvLog(path, columns, 4096)
             csv.write(row)
 
     def event(self, event) -> None:
@@ -107,10 +111,6 @@ class RunLogs:
             for csv in self._logs.values():
                 csv.close()
             self._logs.clear()
-
-
-TX_COLUMNS = ("t_ns", "peer", "stream", "seq", "sent_ns", "bytes")
-RX_COLUMNS = ("t_ns", "sender", "stream", "seq", "sent_ns", "bytes")
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -214,7 +214,7 @@ class Service:
             "rejected": dict(self.codec.rejected),
             "counts": dict(self.counts),
         }
-        (self.logs.directory / f"{self.name}.stats.json").write_text(json.dumps(stats, indent=2) + "\n")
+        (self.logs.directory / layout.stats_file(self.name)).write_text(json.dumps(stats, indent=2) + "\n")
 
     # --- input ----------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr) -> None:
@@ -227,7 +227,7 @@ class Service:
             return
         self.addresses[sender] = addr[:2]
         self.logs.write(
-            "rx",
+            layout.RX,
             RX_COLUMNS,
             (now_ns, sender, type(message).__name__, message.seq, message.sent_ns, len(data)),
         )
@@ -276,7 +276,9 @@ class Service:
             return
         self.counts["sent"] += 1
         self.logs.write(
-            "tx", TX_COLUMNS, (now_ns, peer, type(message).__name__, message.seq, message.sent_ns, len(data))
+            layout.TX,
+            TX_COLUMNS,
+            (now_ns, peer, type(message).__name__, message.seq, message.sent_ns, len(data)),
         )
 
     # --- the one timer ----------------------------------------------------------------

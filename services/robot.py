@@ -38,19 +38,8 @@ from services.camera import pack_truth
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
+from wiremote.runs import layout
 
-TRUTH_COLUMNS = (
-    "t_ns",  # true time (host monotonic)
-    "local_ns",  # the robot's clock
-    "x_mm",
-    "y_mm",
-    "theta_rad",
-    "cmd_left_mm_s",
-    "cmd_right_mm_s",
-    "left_mm_s",
-    "right_mm_s",
-    "lateness_ns",
-)
 MIN_WAKE_EARLY_NS = 50_000
 WAKE_MARGIN_NS = 20_000
 SWITCH_INTERVAL_S = 50e-6
@@ -138,7 +127,7 @@ class RobotService(Service):
             lateness = next((e.lateness_ns for e in events if type(e) is ev.Tick), -1)
             pose = world.pose
             row = (now_true, local, *pose, *world.commanded, *world.actual, lateness)
-            self.logs.write("ground_truth", TRUTH_COLUMNS, row)
+            self.logs.write("ground_truth", layout.REALTIME_TRUTH_COLUMNS, row, layout.GROUND_TRUTH)
             if self.truth_addr is not None:
                 with contextlib.suppress(OSError):
                     self.truth_sock.sendto(pack_truth(now_true, pose, *world.actual), self.truth_addr)

@@ -19,7 +19,6 @@ clock-synchronised estimate, as a deployment on separate hosts would.
 from __future__ import annotations
 
 import contextlib
-import csv
 import ctypes
 import json
 import os
@@ -31,15 +30,15 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import tomli_w
 
-from wiremote.analysis import metrics as m
-from wiremote.config import build
+from wiremote.analysis.summary import summarise
 from wiremote.config.schema import Config
-from wiremote.nodes import events as ev
 from wiremote.nodes.pipeline import Placement
-from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, proxy_seed
+from wiremote.runs import layout
+from wiremote.runs.reader import read_run
+from wiremote.runs.writer import write_facts, write_result
+from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, WIRELESS_LINK, proxy_seed
 
 READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
@@ -83,6 +82,8 @@ def default_out_dir(config: Config) -> Path:
 class System:
     """The five processes of a run. start() → (running) → stop(); usable as a context manager."""
 
+    mode = "realtime"  # as run.json and the summary name it
+
     def __init__(self, config: Config, out: Path, key: str | None = None, extra: dict | None = None):
         self.config = config
         self.out = Path(out)
@@ -112,7 +113,7 @@ class System:
 
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        config_file = self.out / "config.toml"
+        config_file = self.out / layout.CONFIG
         config_file.write_text(tomli_w.dumps(self.config.as_tree()))
         names = (*NODES, "truth", *PROXY_OF.values())
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
@@ -133,13 +134,13 @@ class System:
         common = ["--config", str(config_file), "--out", str(self.out)]
         self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth")])
         self._spawn("controller", ["controller", *common, "--listen", at("controller"),
-                                   "--robot", at(PROXY_OF["controller_robot"])])  # fmt: skip
+                                   "--robot", at(PROXY_OF[WIRELESS_LINK])])  # fmt: skip
         self._spawn("camera", ["camera", *common, "--listen", at("camera"), "--truth", at("truth"),
-                               "--controller", at(PROXY_OF["camera_controller"])])  # fmt: skip
+                               "--controller", at(PROXY_OF[LINK_OF["camera", "controller"]])])  # fmt: skip
         self._wait_ready()
         self.go_ns = time.monotonic_ns()
-        (self.out / "run.json").write_text(
-            json.dumps({"go_ns": self.go_ns, "ports": self.ports, "pids": self.pids()}, indent=2) + "\n"
+        write_facts(
+            self.out, fresh=True, mode=self.mode, go_ns=self.go_ns, ports=self.ports, pids=self.pids()
         )
 
     def pids(self) -> dict[str, int]:
@@ -192,105 +193,13 @@ class System:
 # --- metrics from the logs -------------------------------------------------------------------
 
 
-def read_rows(path: Path) -> list[list[str]]:
-    """The rows of a node's CSV (header dropped); a missing file has none, a torn last line is skipped."""
-    if not path.exists():
-        return []
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    width = len(rows[0]) if rows else 0
-    return [r for r in rows[1:] if len(r) == width]
+def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float, **facts) -> dict:
+    """The run's `--json` object from its logs alone, as `wiremote report` recomputes it.
 
-
-def _ints(rows, i) -> np.ndarray:
-    return np.array([int(r[i]) for r in rows], dtype=np.int64)
-
-
-def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float) -> dict:
-    clocks = {n: build.clock_spec(config, n) for n in NODES}
-
-    def true_of(node, local):
-        spec = clocks[node]
-        return (
-            (np.asarray(local, dtype=np.float64) - spec.offset_s * 1e9) / (1 + spec.drift_ppm * 1e-6)
-        ).astype(np.int64)
-
-    truth = np.array([[float(v) for v in r] for r in read_rows(out / "robot.ground_truth.csv")]).reshape(
-        -1, 10
-    )
-    t_true = truth[:, 0].astype(np.int64)
-    inside = (t_true >= go_ns) & (t_true <= end_ns)
-    truth = truth[inside]
-    t_s = (truth[:, 0] - go_ns) * 1e-9
-    deviation = m.deviation_series(build.path(config), truth[:, 2], truth[:, 3])
-
-    robot_events = []
-    for r in read_rows(out / "robot.Tick.csv"):
-        t = int(r[0])
-        if go_ns <= clocks["robot"].true_ns(t) <= end_ns:
-            robot_events.append(ev.Tick(t, int(r[1]), float(r[2]), float(r[3])))
-    for r in read_rows(out / "robot.Watchdog.csv"):
-        if go_ns <= clocks["robot"].true_ns(int(r[0])) <= end_ns:
-            robot_events.append(ev.Watchdog(int(r[0]), int(r[1]), int(r[2])))
-
-    # Per link: every datagram sent in the run (minus the last second, still in flight at the
-    # stop) matched with its arrival by (stream, seq); true times from the injected clocks.
-    tx = {n: read_rows(out / f"{n}.tx.csv") for n in NODES}
-    rx = {n: read_rows(out / f"{n}.rx.csv") for n in NODES}
-    links = {}
-    stage = None
-    for (sender, receiver), link in LINK_OF.items():
-        sent_rows = [r for r in tx[sender] if r[1] == receiver]
-        arrived: dict[tuple[str, int], int] = {}
-        for r in rx[receiver]:
-            if r[1] == sender:
-                arrived.setdefault((r[2], int(r[3])), int(r[0]))
-        sent_true = true_of(sender, _ints(sent_rows, 4)) if sent_rows else np.zeros(0, np.int64)
-        keep = (sent_true >= go_ns) & (sent_true <= end_ns - 1_000_000_000)
-        released_local = np.array([arrived.get((r[2], int(r[3])), -1) for r in sent_rows], dtype=np.int64)
-        released_true = np.where(released_local >= 0, true_of(receiver, released_local), -1)
-        links[link] = m.link_summary(sent_true[keep], released_true[keep], {})
-        if link == "controller_robot":
-            kinds = np.array([r[2] for r in sent_rows])
-            is_stage = np.isin(kinds, list(m.STAGE_NAMES)) & keep if len(kinds) else keep
-            stage = (sent_rows, is_stage, released_local)
-
-    # The stage stream's one-way delay as the controller estimates it: the robot's arrival
-    # time put into the controller's clock with the controller's latest robot-clock sample.
-    samples = [
-        (int(r[0]), int(r[2])) for r in read_rows(out / "controller.ClockSample.csv") if r[1] == "robot"
-    ]
-    sent_rows, is_stage, released_local = stage
-    sent_local = _ints(sent_rows, 4)[is_stage] if sent_rows else np.zeros(0, np.int64)
-    delays_ms = np.zeros(0)
-    if samples and len(sent_local):
-        sample_t = np.array([s[0] for s in samples])
-        sample_offset = np.array([s[1] for s in samples])
-        arrived = released_local[is_stage]
-        ok = arrived >= 0
-        i = np.clip(np.searchsorted(sample_t, sent_local[ok], side="right") - 1, 0, len(samples) - 1)
-        delays_ms = ((arrived[ok] - sample_offset[i]) - sent_local[ok]) * 1e-6
-
-    all_events = {}
-    for node in NODES:
-        all_events[node] = [
-            ev.Rejected(int(r[0]), r[1], r[2]) for r in read_rows(out / f"{node}.Rejected.csv")
-        ]
-
-    return {
-        "architecture": m.architecture_name(config["placement.architecture"]),
-        "cut": Placement.parse(config["placement.architecture"]).cut,
-        "seed": config["seed"],
-        "duration_s": config["duration_s"],
-        "wall_s": wall_s,
-        "mode": "realtime",
-        "deviation_mm": m.deviation_summary(t_s, deviation, config["warmup_s"]),
-        "links": links,
-        "sender": m.sender_summary(config["sender.strategy"], sent_local, delays_ms),
-        "robot": m.robot_summary(robot_events),
-        "rejected": m.rejected_summary(all_events),
-        "run_dir": str(out),
-    }
+    The measured window [go_ns, end_ns] (host monotonic), the wall time and any other `facts`
+    are recorded in run.json first, so that the reader finds what this summary used."""
+    write_facts(out, go_ns=go_ns, end_ns=end_ns, wall_s=wall_s, **facts)
+    return summarise(read_run(out, config))
 
 
 def run(config: Config, out: str | None, as_json: bool) -> int:
@@ -327,12 +236,11 @@ def run(config: Config, out: str | None, as_json: bool) -> int:
         system.stop()
         for s, handler in previous.items():
             signal.signal(s, handler)
+    facts = {"interrupted": True} if interrupted else {}
     summary = realtime_summary(
-        config, directory, system.go_ns, system.end_ns, time.perf_counter() - wall_start
+        config, directory, system.go_ns, system.end_ns, time.perf_counter() - wall_start, **facts
     )
-    if interrupted:
-        summary["interrupted"] = True
-    (directory / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_result(directory, summary)
     if as_json:
         print(json.dumps(summary))
     else:

@@ -55,23 +55,25 @@ from pathlib import Path
 
 import numpy as np
 
-from services.run import System, default_out_dir, free_ports, read_rows
+from services.run import System, default_out_dir, free_ports
 from wiremote.analysis import metrics as m
-from wiremote.config import build
+from wiremote.analysis.summary import deviation_of, summarise
 from wiremote.config.schema import Config
-from wiremote.topology import LINK_OF, NODES, PROXY_OF, REVERSE_OF
+from wiremote.nodes import events as ev
+from wiremote.runs import layout
+from wiremote.runs.reader import RunData, read_run
+from wiremote.runs.writer import write_facts, write_result
+from wiremote.topology import NODES, PROXY_OF, REVERSE_OF
 
 RECOVERY_HOLD_S = 1.0
 MIN_THRESHOLD_MM = 10.0
 SAMPLE_S = 1.0
 TICK_S = 0.05
 HTTP_TIMEOUT_S = 2.0
-# Which proxy and direction carries each directed link.
+# Which proxy (named by its forward link) and direction carries each directed link.
 LINK_PATH = {
-    "camera_controller": ("camera_controller", "up"),
-    "controller_camera": ("camera_controller", "down"),
-    "controller_robot": ("controller_robot", "up"),
-    "robot_controller": ("controller_robot", "down"),
+    **{forward: (forward, "up") for forward in PROXY_OF},
+    **{REVERSE_OF[forward]: (forward, "down") for forward in PROXY_OF},
 }
 KILLABLE = ("controller", "camera")
 
@@ -189,6 +191,8 @@ def rss_mb(pid: int) -> float | None:
 class SoakSystem(System):
     """System whose camera and controller can be killed and started again."""
 
+    mode = "soak"
+
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.argv: dict[str, list[str]] = {}
@@ -205,7 +209,7 @@ class SoakSystem(System):
         proc.wait()
 
     def restart(self, name: str) -> None:
-        keep = self.out / "incarnations" / f"{name}.{self.incarnation[name]}"
+        keep = self.out / layout.INCARNATIONS / f"{name}.{self.incarnation[name]}"
         keep.mkdir(parents=True)
         for f in self.out.glob(f"{name}.*"):
             shutil.move(str(f), keep / f.name)
@@ -276,26 +280,20 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
                     unexpected.append(name)
             time.sleep(TICK_S)
         boundaries.append((duration, proxy_stats()))
-    end = system.end_ns
-    report = analyse(config, schedule, out, go, end, boundaries, memory)
-    report.update(wall_s=time.perf_counter() - wall0, log=log, unexpected_exits=unexpected, run_dir=str(out))
+    write_facts(out, end_ns=system.end_ns, wall_s=time.perf_counter() - wall0)
+    run = read_run(out, config)
+    run.summary, run.summary_source = summarise(run), "recomputed"
+    write_result(out, run.summary)
+    report = analyse(run, schedule, boundaries, memory)
+    report.update(wall_s=run.wall_s, log=log, unexpected_exits=unexpected, run_dir=str(out))
     report["all_recovered"] = all(p["recovered"] for p in report["phases"] if p["fault"]) and not unexpected
-    (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / layout.SOAK_REPORT).write_text(json.dumps(report, indent=2) + "\n")
     return report
 
 
 
 
 # --- analysis -----------------------------------------------------------------------------------
-
-
-def all_rows(out: Path, node: str, table: str) -> list[list[str]]:
-    """The rows of every incarnation of a node's table, oldest first."""
-    dirs = sorted((out / "incarnations").glob(f"{node}.*"), key=lambda p: int(p.name.rsplit(".", 1)[1]))
-    rows = []
-    for d in [*dirs, out]:
-        rows += read_rows(d / f"{node}.{table}.csv")
-    return rows
 
 
 def recovery_time(t_s: np.ndarray, dev: np.ndarray, after_s: float, until_s: float, threshold: float):
@@ -314,33 +312,23 @@ def recovery_time(t_s: np.ndarray, dev: np.ndarray, after_s: float, until_s: flo
     return None
 
 
-def analyse(config, schedule, out, go, end, boundaries, memory) -> dict:
-    clocks = {n: build.clock_spec(config, n) for n in NODES}
-    truth = np.array([[float(v) for v in r] for r in read_rows(out / "robot.ground_truth.csv")]).reshape(
-        -1, 10
-    )
-    keep = (truth[:, 0] >= go) & (truth[:, 0] <= end)
-    truth = truth[keep]
-    t_s = (truth[:, 0] - go) * 1e-9
-    dev = m.deviation_series(build.path(config), truth[:, 2], truth[:, 3])
+def analyse(run: RunData, schedule: Schedule, boundaries, memory) -> dict:
+    """The soak report of a run read back from its directory (all incarnations of every node)."""
+    config = run.config
+    t_s = run.truth["t_s"]
+    dev = deviation_of(run)
     warmup = config["warmup_s"]
-    dog = read_rows(out / "robot.Watchdog.csv")
-    dog_t = np.array([(clocks["robot"].true_ns(int(r[0])) - go) * 1e-9 for r in dog])
-    dog_stopped = np.array([r[1] == "1" for r in dog], dtype=bool)
+    dog = run.events("robot", ev.Watchdog)
+    dog_t = run.true_ns("robot", [e.t_ns for e in dog]) * 1e-9
+    dog_stopped = np.array([e.stopped == 1 for e in dog], dtype=bool)
     watchdog = dog_t[dog_stopped] if len(dog) else np.zeros(0)
     # Whether the watchdog held the wheels at each truth sample: control has not resumed yet.
     last = np.searchsorted(dog_t, t_s, side="right") - 1 if len(dog) else np.full(len(t_s), -1)
     held = np.where(last >= 0, dog_stopped[np.clip(last, 0, None)] if len(dog) else False, False)
 
-    # Per directed link: send times (true, s) and whether each arrived, matched by
-    # (stream, seq, sender's timestamp), unique across a node's incarnations.
-    links = {}
-    for (sender, receiver), link in LINK_OF.items():
-        arrived = {(r[2], r[3], r[4]) for r in all_rows(out, receiver, "rx") if r[1] == sender}
-        sent = [r for r in all_rows(out, sender, "tx") if r[1] == receiver]
-        ts = np.array([(clocks[sender].true_ns(int(r[4])) - go) * 1e-9 for r in sent])
-        ok = np.array([(r[2], r[3], r[4]) in arrived for r in sent], dtype=bool)
-        links[link] = (ts, ok)
+    # Per directed link: send times (true, s) and whether each arrived (the reader matches them
+    # across a node's incarnations).
+    links = {link: (s.sent_s, s.released_ns >= 0) for link, s in run.links.items()}
 
     faults = list(schedule.faults)
     first = faults[0].at_s if faults else config["duration_s"]
@@ -356,17 +344,12 @@ def analyse(config, schedule, out, go, end, boundaries, memory) -> dict:
     phases = []
     for name, fault, start, stop in spans:
         sel = (t_s >= start) & (t_s < stop)
-        d = dev[sel]
         phase = {
             "name": name,
             "fault": None if fault is None else {k: v for k, v in fault.__dict__.items() if v != ""},
             "start_s": round(start, 3),
             "end_s": round(stop, 3),
-            "deviation_mm": {
-                "mean": float(d.mean()) if len(d) else None,
-                "p95": float(np.percentile(d, 95)) if len(d) else None,
-                "max": float(d.max()) if len(d) else None,
-            },
+            "deviation_mm": m.deviation_summary(t_s[sel], dev[sel], start),
             "watchdog_stops": int(((watchdog >= start) & (watchdog < stop)).sum()),
         }
         if fault is not None:
@@ -409,7 +392,7 @@ def analyse(config, schedule, out, go, end, boundaries, memory) -> dict:
         "architecture": m.architecture_name(config["placement.architecture"]),
         "recovery_threshold_mm": threshold,
         "recovery_hold_s": RECOVERY_HOLD_S,
-        "deviation_mm": m.deviation_summary(t_s, dev, warmup),
+        "deviation_mm": run.summary["deviation_mm"] if run.summary else m.deviation_summary(t_s, dev, warmup),
         "phases": phases,
         "memory": {proc: series for proc, series in memory.items()},
         "memory_growth": growth,
@@ -427,9 +410,7 @@ def format_report(report: dict) -> str:
         rec = "-" if p["fault"] is None else (f"{p['recovery_s']:.2f}s" if p["recovered"] else "NEVER")
         d = p["deviation_mm"]
         lk = p["links"]
-        lost = ", ".join(
-            f"{lk[n]['lost']}/{lk[n]['proxy_dropped']}" for n in ("camera_controller", "controller_robot")
-        )
+        lost = ", ".join(f"{lk[n]['lost']}/{lk[n]['proxy_dropped']}" for n in PROXY_OF)
         p95 = f"{d['p95']:.1f}" if d["p95"] is not None else "-"
         mx = f"{d['max']:.1f}" if d["max"] is not None else "-"
         lines.append(

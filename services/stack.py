@@ -31,9 +31,11 @@ from netem.cli import _run_loop, _wait_for_signal
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, ProxyConfig, UdpProxy
 from services.base import address, resolve_udp
-from services.run import read_rows, realtime_summary
-from wiremote.config import build
+from services.run import realtime_summary
 from wiremote.config.schema import Config
+from wiremote.runs import layout
+from wiremote.runs.reader import closed_loop_window
+from wiremote.runs.writer import write_facts, write_result
 from wiremote.topology import FORWARD_LINKS, NODES, REVERSE_OF, proxy_seed
 
 RESOLVE_TIMEOUT_S = 120.0
@@ -104,22 +106,6 @@ async def _serve_link(args, config: Config, up, down) -> int:
 # --- wiremote collect ---------------------------------------------------------------------------
 
 
-def closed_loop_window(config: Config, out: Path) -> tuple[int, int]:
-    """(go_ns, end_ns) in true time: while every node was sending, at most duration_s long."""
-    firsts, lasts = [], []
-    for node in NODES:
-        rows = read_rows(out / f"{node}.tx.csv")
-        if not rows:
-            raise ValueError(f"{node} sent nothing: see its log")
-        spec = build.clock_spec(config, node)
-        firsts.append(spec.true_ns(int(rows[0][4])))
-        lasts.append(spec.true_ns(int(rows[-1][4])))
-    go, end = max(firsts), min(lasts)
-    if end <= go:
-        raise ValueError("the three nodes never ran at the same time")
-    return go, min(end, go + int(config["duration_s"] * 1e9))
-
-
 def wait_for_nodes(out: Path, since: float, timeout_s: float) -> list[str]:
     """Wait until each node has written its stats (it does so last, when it stops); the missing ones."""
     deadline = time.monotonic() + timeout_s
@@ -127,7 +113,7 @@ def wait_for_nodes(out: Path, since: float, timeout_s: float) -> list[str]:
         missing = [
             n
             for n in NODES
-            if not (out / f"{n}.stats.json").exists() or (out / f"{n}.stats.json").stat().st_mtime < since
+            if not (stats := out / layout.stats_file(n)).exists() or stats.stat().st_mtime < since
         ]
         if not missing or time.monotonic() > deadline:
             return missing
@@ -147,14 +133,15 @@ def collect_main(args: argparse.Namespace, config: Config) -> int:
         )
         return 1
     try:
-        go, end = closed_loop_window(config, out)
+        go, end = closed_loop_window(out, config)
     except ValueError as e:
         print(f"wiremote collect: {e}", file=sys.stderr)
         return 1
-    (out / "config.toml").write_text(tomli_w.dumps(config.as_tree()))
-    summary = realtime_summary(config, out, go, end, (end - go) * 1e-9)
-    summary["measured_s"] = (end - go) * 1e-9
-    (out / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / layout.CONFIG).write_text(tomli_w.dumps(config.as_tree()))
+    measured_s = (end - go) * 1e-9
+    write_facts(out, fresh=True, mode="realtime", measured_s=measured_s)
+    summary = realtime_summary(config, out, go, end, measured_s)
+    write_result(out, summary)
     if args.json:
         print(json.dumps(summary))
     else:

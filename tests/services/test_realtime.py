@@ -22,11 +22,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from services.run import read_rows
 from wiremote.analysis.summary import sim_summary
 from wiremote.config.schema import resolve
 from wiremote.nodes.clock import ClockSpec
 from wiremote.nodes.messages import SyncReply, SyncRequest
+from wiremote.runs import layout
+from wiremote.runs.reader import read_table
 from wiremote.sim.simulator import simulate
 from wiremote.wire import codec as p
 
@@ -89,8 +90,11 @@ def test_controller_architecture_matches_sim_and_watchdog_stops_after_kill(run_s
 
     # Watchdog: wheels stop within timeout + one tick of the last command the robot received.
     out = system.out
-    last_rx = max(int(r[0]) for r in read_rows(out / "robot.rx.csv") if r[2] == "WheelCommand")
-    stops = [int(r[0]) for r in read_rows(out / "robot.Watchdog.csv") if r[1] == "1" and int(r[0]) > last_rx]
+    last_rx = max(
+        int(r["t_ns"]) for r in read_table(out / "robot.rx.csv").dicts() if r["stream"] == "WheelCommand"
+    )
+    dog = read_table(out / "robot.Watchdog.csv").dicts()
+    stops = [int(r["t_ns"]) for r in dog if r["stopped"] == "1" and int(r["t_ns"]) > last_rx]
     assert stops, "the watchdog never stopped the wheels"
     silence_ms = (stops[0] - last_rx) * 1e-6
     print(
@@ -98,8 +102,10 @@ def test_controller_architecture_matches_sim_and_watchdog_stops_after_kill(run_s
         f"(killed {(killed['t_ns'] - last_rx) * 1e-6:.1f} ms after it)"
     )
     assert TIMEOUT_MS <= silence_ms <= TIMEOUT_MS + TICK_MS + 20.0  # 20 ms: this VM's worst tick stall
-    after = [r for r in read_rows(out / "robot.ground_truth.csv") if int(r[1]) >= stops[0]]
-    assert after and all(float(r[5]) == 0.0 and float(r[6]) == 0.0 for r in after)
+    after = [r for r in read_table(out / layout.GROUND_TRUTH).dicts() if int(r["local_ns"]) >= stops[0]]
+    assert after and all(
+        float(r["cmd_left_mm_s"]) == 0.0 and float(r["cmd_right_mm_s"]) == 0.0 for r in after
+    )
     # The SIGKILLed controller left whole lines only.
     assert_whole_lines(out, "controller")
 
@@ -127,9 +133,9 @@ def test_robot_architecture_with_skewed_clocks_and_sync_error(run_system):
     errors = {}
     for peer in ("robot", "camera"):
         rows = [
-            (int(r[0]), int(r[2]))
-            for r in read_rows(system.out / "controller.ClockSample.csv")
-            if r[1] == peer
+            (int(r["t_ns"]), int(r["offset_ns"]))
+            for r in read_table(system.out / "controller.ClockSample.csv").dicts()
+            if r["peer"] == peer
         ]
         assert len(rows) >= 10
         t_end = rows[-1][0]
@@ -278,5 +284,5 @@ def test_forged_replayed_stale_and_floods_are_counted_and_service_survives(tmp_p
     assert counted >= 0.95 * (len(flood) + 6)  # the kernel may drop a few under the flood
     assert rejected["malformed"] >= 0.9 * 10_000  # the signed random objects
     # The Rejected log has one whole row per rejection (the node's own, e.g. "unexpected", besides).
-    rows = [r for r in read_rows(tmp_path / f"{name}.Rejected.csv") if r[1] in p.REASONS]
+    rows = [r for r in read_table(tmp_path / f"{name}.Rejected.csv").dicts() if r["reason"] in p.REASONS]
     assert len(rows) == sum(rejected.values())

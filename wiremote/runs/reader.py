@@ -79,12 +79,18 @@ class Table:
     def __contains__(self, name: str) -> bool:
         return name in self.columns
 
+    def dicts(self) -> list[dict[str, str]]:
+        """Each row as {column: text}."""
+        return [dict(zip(self.columns, r, strict=True)) for r in self.rows]
+
     def cells(self, name: str) -> list[str]:
         """The text of one column."""
         try:
             i = self.columns.index(name)
         except ValueError:
-            raise RunDirectoryError(f"{self.path}: no column {name!r} (has {', '.join(self.columns)})") from None
+            raise RunDirectoryError(
+                f"{self.path}: no column {name!r} (has {', '.join(self.columns)})"
+            ) from None
         return [r[i] for r in self.rows]
 
     def column(self, name: str, kind: type = str) -> np.ndarray:
@@ -265,7 +271,10 @@ def from_sim(result: SimResult) -> RunData:
     """A simulated run as the reader would return it from its directory, without the files."""
     links = {
         name: LinkSeries(
-            np.asarray(r.kind), np.asarray(r.sent_ns, np.int64), np.asarray(r.released_ns, np.int64), r.dropped
+            np.asarray(r.kind),
+            np.asarray(r.sent_ns, np.int64),
+            np.asarray(r.released_ns, np.int64),
+            r.dropped,
         )
         for name, r in result.links.items()
     }
@@ -297,7 +306,8 @@ def read_run(directory: str | Path, config: Config | None = None) -> RunData:
         except ConfigError as e:
             raise RunDirectoryError(f"{path}: {e}") from None
     truth_path = next(
-        (directory / n for n in (layout.GROUND_TRUTH, layout.OLD_GROUND_TRUTH) if (directory / n).exists()), None
+        (directory / n for n in (layout.GROUND_TRUTH, layout.OLD_GROUND_TRUTH) if (directory / n).exists()),
+        None,
     )
     if truth_path is None:
         raise RunDirectoryError(f"{directory}: no {layout.GROUND_TRUTH} (not a run directory)")
@@ -324,9 +334,7 @@ def read_facts(directory: Path) -> dict:
 
 def node_table(directory: Path, node: str, table: str, columns: tuple[str, ...] = ()) -> Table:
     """A node's table across all its incarnations (a restarted service's earlier files), oldest first."""
-    dirs = sorted(
-        (directory / layout.INCARNATIONS).glob(f"{node}.*"), key=lambda p: _incarnation_number(p)
-    )
+    dirs = sorted((directory / layout.INCARNATIONS).glob(f"{node}.*"), key=lambda p: _incarnation_number(p))
     merged = read_table(directory / layout.node_file(node, table), columns)
     earlier = [read_table(d / layout.node_file(node, table), merged.columns) for d in dirs]
     if not earlier:
@@ -430,7 +438,9 @@ def _read_realtime(directory: Path, config: Config, facts: dict, truth_table: Ta
         sel = tx[sender].column("peer") == receiver
         kind = tx[sender].column("stream")[sel]
         sent_local = tx[sender].column("sent_ns", int)[sel]
-        keys = zip(kind.tolist(), tx[sender].column("seq", int)[sel].tolist(), sent_local.tolist(), strict=True)
+        keys = zip(
+            kind.tolist(), tx[sender].column("seq", int)[sel].tolist(), sent_local.tolist(), strict=True
+        )
         got = rx[receiver]
         from_sender = got.column("sender") == sender
         arrived: dict[tuple, int] = {}
