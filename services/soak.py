@@ -291,8 +291,6 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     return report
 
 
-
-
 # --- analysis -----------------------------------------------------------------------------------
 
 

@@ -187,4 +187,3 @@ def register(subparsers, add_run_options) -> None:
         help="stats files older than this many seconds before the start are a previous run's (default 60)",
     )
     c.set_defaults(func=collect_main)
-

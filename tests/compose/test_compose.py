@@ -169,6 +169,9 @@ def test_compose_runs_the_experiment_and_leaves_nothing(tmp_path):
                 f"no result.json; collect said: {logs.stdout[-2000:]}{logs.stderr[-2000:]}; files {files}"
             )
         result = json.loads((run_dir / "result.json").read_text())
+        # The robot's ground truth under the one name both modes use (robot.ground_truth.csv before).
+        names = {f.name for f in run_dir.iterdir()}
+        has_truth = "ground_truth.csv" in names and "robot.ground_truth.csv" not in names
         links = {
             n: json.loads((run_dir / f"link_{n}.stats.json").read_text())
             for n in ("camera_controller", "controller_robot")
@@ -186,6 +189,7 @@ def test_compose_runs_the_experiment_and_leaves_nothing(tmp_path):
     timings["total_s"] = time.monotonic() - t0
     print("compose test timings:", json.dumps({k: round(v, 1) for k, v in timings.items()}), file=sys.stderr)
 
+    assert has_truth
     # Every container ran to its end and exited 0.
     codes = dict(line.rsplit(" ", 1) for line in exited if line.strip())
     assert len(codes) == 6 and set(codes.values()) == {"0"}, codes
