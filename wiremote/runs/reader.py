@@ -480,7 +480,7 @@ def _read_realtime(directory: Path, config: Config, facts: dict, truth_table: Ta
 def _estimate(directory: Path, sender: str, receiver: str, sent_local, rx_local) -> StreamEstimate:
     """Each arrival put into the sender's clock with the sender's latest sample of the receiver's
     clock at the send (its ClockSample log): the delay a deployment on separate hosts measures."""
-    samples = node_table(directory, sender, "ClockSample", ev.ClockSample._fields)
+    samples = node_table(directory, sender, ev.ClockSample.__name__, ev.ClockSample._fields)
     of_peer = samples.column("peer") == receiver
     sample_t = samples.column("t_ns", int)[of_peer]
     sample_offset = samples.column("offset_ns", int)[of_peer]
