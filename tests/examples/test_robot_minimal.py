@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from services.run import read_rows
 from wiremote.config import build
 from wiremote.config.schema import resolve
+from wiremote.runs.reader import read_table
 
 ROBOT = Path(__file__).parents[2] / "examples" / "robot_minimal.py"
 CONTROLLER_S = 4.0
@@ -121,24 +121,26 @@ def test_minimal_robot_is_driven_by_the_controller(tmp_path):
     assert counts["watchdog_stops"] >= 1
     assert counts["rejected"] == {"malformed": 0, "auth": 0, "replay": 0, "stale": 0}
 
-    rx = [r for r in read_rows(tmp_path / "controller.rx.csv") if r[1] == "robot"]
-    statuses = [r for r in rx if r[2] == "RobotStatus"]
+    received = read_table(tmp_path / "controller.rx.csv").dicts()
+    rx = [r for r in received if r["sender"] == "robot"]
+    statuses = [r for r in rx if r["stream"] == "RobotStatus"]
     assert len(statuses) >= 0.5 * ticks
-    assert sum(r[2] == "SyncReply" for r in rx) >= 8
+    assert sum(r["stream"] == "SyncReply" for r in rx) >= 8
     stats = json.loads((tmp_path / "controller.stats.json").read_text())
     assert all(n == 0 for n in stats["rejected"].values()), stats
     # The camera saw the robot through its truth channel and sent the controller what it saw.
-    assert sum(r[2] == "Observation" for r in read_rows(tmp_path / "controller.rx.csv")) >= 30
+    assert sum(r["stream"] == "Observation" for r in received) >= 30
 
-    clock_rows = read_rows(tmp_path / "controller.ClockSample.csv")
-    samples = [(int(r[2]), int(r[3])) for r in clock_rows if r[1] == "robot"]
+    clock_rows = read_table(tmp_path / "controller.ClockSample.csv").dicts()
+    samples = [(int(r["offset_ns"]), int(r["delay_ns"])) for r in clock_rows if r["peer"] == "robot"]
     assert len(samples) >= 8
     offset_ns = samples[-1][0]
     # robot − controller: the controller's clock is 5 s ahead of the host's monotonic clock the robot uses.
     assert abs(offset_ns + CONTROLLER_OFFSET_S * 1e9) < 2e6, offset_ns
     assert 0 <= min(d for _, d in samples) < 5e6
     # The robot's AppliedCommands, placed in the controller's clock, say when each command acted.
-    delays_ms = [int(r[2]) * 1e-6 for r in read_rows(tmp_path / "controller.StreamDelay.csv")]
+    stream_delays = read_table(tmp_path / "controller.StreamDelay.csv").column("delay_ns", int)
+    delays_ms = [d * 1e-6 for d in stream_delays.tolist()]
     print(f"send→act delay: p50 {statistics.median(delays_ms):.2f} ms over {len(delays_ms)} commands")
     assert len(delays_ms) >= 0.3 * ticks
     assert 0.0 < statistics.median(delays_ms) < 20.0  # the next 10 ms tick, plus loopback
