@@ -205,6 +205,7 @@ class Link:
         self.events = events
         self._corrupt_rng = np.random.default_rng(rng.integers(1 << 63))
         self._arrival_seq = 0
+        self._rng = rng
         self.set_profile(profile, rng)
 
     @property
@@ -218,7 +219,9 @@ class Link:
             self.model.set_profile(profile)
             return
         if rng is None:
-            rng = self.model.rng
+            # A model without an rng (one substituted in a test) falls back to the link's.
+            rng = getattr(self.model, "rng", None) or self._rng
+        self._rng = rng
         self.model = LinkModel(profile, rng)
 
     def count_drop(self, reason: str) -> None:
@@ -228,30 +231,52 @@ class Link:
 
     def offer(self, data: bytes, now_ns: int, sock: socket.socket, addr, mapping) -> None:
         """A datagram arrived for this direction at `now_ns`. Loop thread only."""
-        verdict = self.model.submit(now_ns, len(data))
+        try:
+            verdict = self.model.submit(now_ns, len(data))
+            dropped = verdict.dropped
+            releases = [] if dropped is not None else list(verdict.releases)
+            dropped = None if dropped is None else dropped if isinstance(dropped, str) else "model"
+        except Exception as exc:  # a model error loses this datagram, not the link
+            self.count_drop("model_error")
+            self.scheduler.count_error("model_raised", f"{self.name}: {type(exc).__name__}: {exc}")
+            return
         stats = self.stats
         seq = self._arrival_seq
         self._arrival_seq += 1
         with stats.lock:
             stats.received += 1
-            if verdict.dropped is not None or not verdict.releases:
-                stats.dropped[verdict.dropped or "model"] += 1
+            if dropped is not None or not releases:
+                stats.dropped[dropped or "model"] += 1
                 return
-            stats.duplicated += len(verdict.releases) - 1
-            stats.queue_depth += len(verdict.releases)
+            stats.duplicated += len(releases) - 1
+            stats.queue_depth += len(releases)
             if mapping is not None:
-                mapping.pending += len(verdict.releases)
-        for release in verdict.releases:
-            payload = data
-            bit = _corrupt_bit(release, len(data), self._corrupt_rng)
-            if bit is not None:
-                flipped = bytearray(data)
-                flipped[(bit // 8) % len(data)] ^= 1 << (bit % 8)
-                payload = bytes(flipped)
-                with stats.lock:
-                    stats.corrupted += 1
-            copy = _Copy(payload, sock, addr, now_ns, seq, mapping)
-            self.scheduler.submit(release.at_ns, self._release, copy)
+                mapping.pending += len(releases)
+        for release in releases:
+            copy = _Copy(data, sock, addr, now_ns, seq, mapping)
+            try:
+                bit = _corrupt_bit(release, len(data), self._corrupt_rng)
+                if bit is not None:
+                    flipped = bytearray(data)
+                    flipped[(bit // 8) % len(data)] ^= 1 << (bit % 8)
+                    copy.data = bytes(flipped)
+                    with stats.lock:
+                        stats.corrupted += 1
+                due_ns = release.at_ns
+            except Exception as exc:
+                self.scheduler.count_error("bad_release", f"{self.name}: {type(exc).__name__}: {exc}")
+                self._dropped(copy, "bad_release")
+                continue
+            self.scheduler.submit(due_ns, self._release, copy, self._dropped)
+
+    def _dropped(self, copy: _Copy, reason: str) -> None:
+        """The scheduler will not release `copy` (a release error): count it as dropped."""
+        stats = self.stats
+        with stats.lock:
+            stats.queue_depth -= 1
+            stats.dropped["release_error"] += 1
+            if copy.mapping is not None:
+                copy.mapping.pending -= 1
 
     def _release(self, copy: _Copy, due_ns: int) -> None:
         """Runs on the release thread (or inline when already due): send, then count."""
@@ -310,9 +335,11 @@ class _ListenProtocol(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr) -> None:
         try:
             self.proxy.from_client(data, addr)
-        except Exception:  # nothing a peer sends may stop the proxy
+        except Exception as exc:  # nothing a peer sends may stop the proxy
             self.proxy.up.count_drop("internal_error")
-            log.exception("dropping a client datagram after an internal error")
+            self.proxy.events.warning(
+                "internal_error", "client datagram from %s: %s: %s", addr, type(exc).__name__, exc
+            )
 
     def error_received(self, exc: Exception) -> None:
         self.proxy.events.warning("icmp_error", "listen socket: %s", exc)
@@ -326,9 +353,9 @@ class _UpstreamProtocol(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr) -> None:
         try:
             self.proxy.from_upstream(data, self.mapping)
-        except Exception:
+        except Exception as exc:
             self.proxy.down.count_drop("internal_error")
-            log.exception("dropping an upstream datagram after an internal error")
+            self.proxy.events.warning("internal_error", "upstream datagram: %s: %s", type(exc).__name__, exc)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable when the upstream is down: not a datagram, just noted.
@@ -347,6 +374,7 @@ class UdpProxy:
         self.down = Link("down", config.down_profile, down_rng, self.scheduler, self.events)
         self.mappings: dict[object, Mapping] = {}
         self.expired_mappings = 0
+        self.evicted_mappings = 0  # closed to make room for a new client in a full table
         self.started_ns = clock_ns()
         self._listen_sock: socket.socket | None = None
         self._listen_transport: asyncio.DatagramTransport | None = None
@@ -427,9 +455,19 @@ class UdpProxy:
 
     def _open_mapping(self, addr, now_ns: int) -> Mapping | None:
         if len(self.mappings) >= self.config.max_clients:
-            self.up.count_drop("too_many_clients")
-            self.events.warning("too_many_clients", "refusing %s", addr)
-            return None
+            # A full table makes room rather than refuse: a restarted node (a new
+            # source port) must always get in, even past a flood of spoofed ports.
+            # Ones with copies still due go last: their socket is about to send.
+            idlest = min(self.mappings.values(), key=lambda m: (m.pending > 0, m.last_active_ns))
+            self._close_mapping(idlest)
+            self.evicted_mappings += 1
+            self.events.warning(
+                "mapping_evicted",
+                "table full (%d): evicted %s for %s",
+                self.config.max_clients,
+                idlest.client_addr,
+                addr,
+            )
         try:
             sock = _udp_socket(self._upstream_family)
             sock.connect(self._upstream_sockaddr)  # replies from anyone else are refused
@@ -442,10 +480,12 @@ class UdpProxy:
         # The socket sends at once; its reading side is attached asynchronously
         # (replies wait in the kernel buffer meanwhile).
         task = asyncio.ensure_future(self._attach_upstream(mapping))
-        task.add_done_callback(_log_task_error)
+        task.add_done_callback(self._log_task_error)
         return mapping
 
     async def _attach_upstream(self, mapping: Mapping) -> None:
+        if self.mappings.get(mapping.client_addr) is not mapping:
+            return  # evicted before its reading side was attached; the socket is closed
         transport, _ = await self._loop.create_datagram_endpoint(
             lambda: _UpstreamProtocol(self, mapping), sock=mapping.sock
         )
@@ -480,6 +520,10 @@ class UdpProxy:
             await asyncio.sleep(period_s)
             self.expire_idle(clock_ns())
 
+    def _log_task_error(self, task: asyncio.Task) -> None:
+        if not task.cancelled() and task.exception() is not None:
+            self.events.warning("task_error", "attaching a mapping failed: %r", task.exception())
+
     # -- control --------------------------------------------------------------
 
     def reset(self) -> None:
@@ -489,6 +533,8 @@ class UdpProxy:
         )
         self.up.set_profile(self.config.up_profile, up_rng)
         self.down.set_profile(self.config.down_profile, down_rng)
+        self.scheduler.reset_errors()
+        self.scheduler.start()  # a no-op while the release thread runs, as it always should
         for link in self.links.values():
             with link.stats.lock:
                 queued = link.stats.queue_depth
@@ -500,7 +546,10 @@ class UdpProxy:
             "uptime_s": round((clock_ns() - self.started_ns) / 1e9, 3),
             "mappings": len(self.mappings),
             "expired_mappings": self.expired_mappings,
+            "evicted_mappings": self.evicted_mappings,
+            "events_logged": dict(self.events.counts),
             "release_errors": self.scheduler.errors,
+            "release_errors_by_reason": self.scheduler.error_counts(),
             "up": self.up.stats.snapshot(),
             "down": self.down.stats.snapshot(),
         }
@@ -516,8 +565,3 @@ def _udp_socket(family: int) -> socket.socket:
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, option, SOCKET_BUFFER_BYTES)
     return sock
-
-
-def _log_task_error(task: asyncio.Task) -> None:
-    if not task.cancelled() and task.exception() is not None:
-        log.error("proxy task failed: %r", task.exception())

@@ -25,6 +25,13 @@ microseconds) on an unimpaired path while keeping release order.
 
 Every entry runs under one lock, so releases never overlap and leave in deadline
 order (ties in submission order).
+
+Nothing an entry carries can stop the thread: a due time that is not an integer
+number of nanoseconds, or lies more than `MAX_DUE_AHEAD_NS` ahead, is refused at
+submission; a release function that raises loses that one packet. Either way the
+entry's `on_drop(payload, reason)` is told and the error is counted by reason in
+`errors_by_reason`; the thread goes on. Sleeps are capped at `MAX_SLEEP_S`, so no
+due time, however far, reaches the condition variable's timeout limit.
 """
 
 from __future__ import annotations
@@ -33,15 +40,19 @@ import ctypes
 import heapq
 import itertools
 import logging
+import math
+import operator
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
 log = logging.getLogger(__name__)
 
 ReleaseFn = Callable[[Any, int], None]  # (payload, due_ns) -> None; sends the packet
+DropFn = Callable[[Any, str], None]  # (payload, reason) -> None; the packet will not be released
 
 _PR_SET_TIMERSLACK = 29
 DEFAULT_SPIN_NS = 200_000  # the most a release may spin
@@ -52,6 +63,14 @@ OVERSHOOT_WINDOW = 64
 # for up to the interpreter's switch interval (5 ms by default). The proxy lowers
 # it so a release is never held up by more than this.
 DEFAULT_SWITCH_INTERVAL_S = 50e-6
+# Profiles bound each time to an hour; queues behind a slow rate add more, but a
+# packet due more than a day ahead is an error of the model, not a delay.
+MAX_DUE_AHEAD_NS = 86_400 * 10**9
+# The longest single sleep of the release thread: far below threading.TIMEOUT_MAX.
+MAX_SLEEP_S = 1.0
+# Errors of each reason logged in full before the log thins to one in ERROR_LOG_EVERY.
+ERROR_LOG_FIRST = 5
+ERROR_LOG_EVERY = 1000
 
 
 def lower_timer_slack() -> bool:
@@ -71,19 +90,49 @@ class ReleaseScheduler:
     def __init__(self, spin_ns: int = DEFAULT_SPIN_NS, clock: Callable[[], int] = time.monotonic_ns):
         self.spin_ns = spin_ns
         self.clock = clock
-        self._heap: list[tuple[int, int, ReleaseFn, Any]] = []
+        self._heap: list[tuple[int, int, ReleaseFn, Any, DropFn | None]] = []
         self._tie = itertools.count()
         self._cond = threading.Condition(threading.Lock())
         self._running = False
         self._thread: threading.Thread | None = None
-        self.errors = 0  # release functions that raised (each is caught and logged)
+        self.errors_by_reason: Counter[str] = Counter()  # packets lost to errors, by reason
+        self._errors_lock = threading.Lock()
         self.wake_early_ns = min(spin_ns, 100_000)  # adapted to measured sleep overshoot
         self._overshoots_ns: list[int] = []
 
     # -- lifecycle -------------------------------------------------------------
 
+    @property
+    def errors(self) -> int:
+        """Packets lost to release errors, all reasons."""
+        with self._errors_lock:
+            return sum(self.errors_by_reason.values())
+
+    def error_counts(self) -> dict[str, int]:
+        """A copy of `errors_by_reason`."""
+        with self._errors_lock:
+            return dict(self.errors_by_reason)
+
+    def reset_errors(self) -> None:
+        """Zero the error counters."""
+        with self._errors_lock:
+            self.errors_by_reason.clear()
+
+    def count_error(self, reason: str, detail: str = "") -> None:
+        """Count (and log, rate-limited, one line) a packet lost to an error; any thread."""
+        with self._errors_lock:
+            self.errors_by_reason[reason] += 1
+            n = self.errors_by_reason[reason]
+        if n <= ERROR_LOG_FIRST or n % ERROR_LOG_EVERY == 0:
+            log.warning("release error %s (#%d): %s", reason, n, detail)
+
+    def alive(self) -> bool:
+        """Whether the release thread runs."""
+        return self._thread is not None and self._thread.is_alive()
+
     def start(self) -> None:
-        if self._thread is not None:
+        """Start the release thread (again, should it ever have ended)."""
+        if self.alive():
             return
         self._running = True
         self._thread = threading.Thread(target=self._run, name="netem-release", daemon=True)
@@ -104,25 +153,46 @@ class ReleaseScheduler:
 
     # -- submission (any thread) -----------------------------------------------
 
-    def submit(self, due_ns: int, release: ReleaseFn, payload: Any) -> None:
+    def submit(self, due_ns: int, release: ReleaseFn, payload: Any, on_drop: DropFn | None = None) -> None:
+        """Release `payload` at `due_ns`; a due time that cannot be met drops it (`on_drop`)."""
+        try:
+            if isinstance(due_ns, float):
+                due_ns = int(due_ns) if math.isfinite(due_ns) else None
+            else:
+                due_ns = operator.index(due_ns)
+        except TypeError:
+            due_ns = None
+        if due_ns is None:
+            self._drop(payload, on_drop, "bad_due_time", "not a finite integer of ns")
+            return
         with self._cond:
             heap = self._heap
-            if (not heap or heap[0][0] > due_ns) and due_ns <= self.clock():
-                self._call(release, payload, due_ns)
+            now_ns = self.clock()
+            if due_ns - now_ns > MAX_DUE_AHEAD_NS:
+                self._drop(payload, on_drop, "due_too_far", f"{(due_ns - now_ns) / 1e9:.3g} s ahead")
                 return
-            heapq.heappush(heap, (due_ns, next(self._tie), release, payload))
+            if (not heap or heap[0][0] > due_ns) and due_ns <= now_ns:
+                self._call(release, payload, due_ns, on_drop)
+                return
+            heapq.heappush(heap, (due_ns, next(self._tie), release, payload, on_drop))
             if heap[0][0] == due_ns:
                 self._cond.notify()  # a new earliest deadline: re-plan the sleep
 
     # -- release thread ----------------------------------------------------------
 
-    def _call(self, release: ReleaseFn, payload: Any, due_ns: int) -> None:
+    def _drop(self, payload: Any, on_drop: DropFn | None, reason: str, detail: str) -> None:
+        self.count_error(reason, detail)
+        if on_drop is not None:
+            try:
+                on_drop(payload, reason)
+            except Exception as exc:  # accounting must not kill the thread either
+                self.count_error("drop_raised", f"{type(exc).__name__}: {exc}")
+
+    def _call(self, release: ReleaseFn, payload: Any, due_ns: int, on_drop: DropFn | None) -> None:
         try:
             release(payload, due_ns)
-        except Exception:  # a release must never kill the thread
-            self.errors += 1
-            if self.errors <= 10 or self.errors % 1000 == 0:
-                log.exception("release failed (%d so far)", self.errors)
+        except Exception as exc:  # a release must never kill the thread
+            self._drop(payload, on_drop, "release_raised", f"{type(exc).__name__}: {exc}")
 
     def _learn_overshoot(self, overshoot_ns: int) -> None:
         samples = self._overshoots_ns
@@ -134,6 +204,20 @@ class ReleaseScheduler:
 
     def _run(self) -> None:
         lower_timer_slack()
+        while True:
+            try:
+                self._serve_heap()
+                return
+            except Exception as exc:  # whatever went wrong, the head entry goes and the thread stays
+                with self._cond:
+                    head = heapq.heappop(self._heap) if self._heap else None
+                detail = f"{type(exc).__name__}: {exc}"
+                if head is None:
+                    self.count_error("scheduler_error", detail)
+                else:
+                    self._drop(head[3], head[4], "scheduler_error", detail)
+
+    def _serve_heap(self) -> None:
         clock, heap, cond = self.clock, self._heap, self._cond
         cond.acquire()
         try:
@@ -146,7 +230,10 @@ class ReleaseScheduler:
                 remaining_ns = due_ns - now_ns
                 if remaining_ns > self.wake_early_ns:
                     planned_wake_ns = due_ns - self.wake_early_ns
-                    if not cond.wait((planned_wake_ns - now_ns) / 1e9):
+                    sleep_s = (planned_wake_ns - now_ns) / 1e9
+                    if sleep_s > MAX_SLEEP_S:
+                        cond.wait(MAX_SLEEP_S)  # a long wait in steps, re-planned each time
+                    elif not cond.wait(sleep_s):
                         self._learn_overshoot(clock() - planned_wake_ns)
                     continue  # the head may have changed while asleep
                 if remaining_ns > 0:
@@ -159,7 +246,7 @@ class ReleaseScheduler:
                     continue
                 now_ns = clock()
                 while heap and heap[0][0] <= now_ns:
-                    entry_due_ns, _, release, payload = heapq.heappop(heap)
-                    self._call(release, payload, entry_due_ns)
+                    entry_due_ns, _, release, payload, on_drop = heapq.heappop(heap)
+                    self._call(release, payload, entry_due_ns, on_drop)
         finally:
             cond.release()
