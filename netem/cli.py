@@ -10,15 +10,28 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import math
 import signal
 import sys
 from pathlib import Path
 
+from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import MAX_UDP_PAYLOAD_BYTES, Address, ProxyConfig, UdpProxy
 from netem.scheduler import DEFAULT_SPIN_NS
+from netem.traces import TraceError, read_bounded_text
 
 EXIT_USAGE = 2
+
+# Bounds of the command-line numbers, checked where they are parsed.
+MAX_SEED = 2**63  # exclusive: numpy's SeedSequence takes any int >= 0, the config keeps int64
+MAX_CLIENTS = 65_536  # each mapping is a socket
+MAX_IDLE_TIMEOUT_S = 7 * 86_400.0
+MAX_DURATION_S = 86_400.0
+MAX_SPIN_US = 1_000_000
+MAX_ECHO_DATAGRAM_BYTES = MAX_UDP_PAYLOAD_BYTES - 8  # room for the stamp
+MAX_MEASURE_WAIT_S = 60.0
+MIN_CONTROL_TOKEN_CHARS = 16
 
 PROXY_DESCRIPTION = """\
 A userspace UDP impairment proxy with Linux netem's syntax.
@@ -37,7 +50,9 @@ Datagrams longer than --max-datagram are dropped and counted; so are datagrams
 from new clients beyond --max-clients. Mappings idle (no traffic either way)
 for --idle-timeout seconds are closed.
 
-With --control H:P (keep it on loopback), an HTTP/JSON API:
+With --control H:P (loopback by default: ":8474" is 127.0.0.1:8474), an HTTP/JSON
+API; --control-token-file FILE makes every request need "Authorization: Bearer
+TOKEN" (401 otherwise), and is required for a non-loopback --control:
   GET /profile, PUT /profile/up|down {"netem": "..."} (400 and no change if it
   does not parse), GET /stats, POST /reset (zero statistics, restore the
   startup profiles and seeds).
@@ -57,24 +72,73 @@ def _address(text: str) -> Address:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+def bounded_int(low: int, high: int):
+    """An argparse type: a decimal integer in [low, high]."""
+
+    def parse(text: str) -> int:
+        stripped = text.strip()
+        digits = stripped.removeprefix("-")
+        if not (digits.isascii() and digits.isdigit()) or len(digits) > 30:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+        value = int(stripped)
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected an integer in [{low}, {high}], got {text!r}")
+        return value
+
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
+def bounded_float(low: float, high: float, low_open: bool = True):
+    """An argparse type: a finite number in (low, high] (or [low, high]); never NaN or inf."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        above = value > low if low_open else value >= low
+        if not (math.isfinite(value) and above and value <= high):
+            bounds = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+            raise argparse.ArgumentTypeError(f"expected a number in {bounds}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_float = bounded_float(0.0, MAX_DURATION_S)
+
+
+def one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Make `parser` report bad arguments on one stderr line (exit 2), not usage + error."""
+
+    def error(message: str):
+        parser.exit(EXIT_USAGE, f"{parser.prog}: {message} (see --help)\n")
+
+    parser.error = error
+    return parser
+
+
+def read_control_token(path: str) -> str:
+    """The bearer token in file `path` (surrounding whitespace stripped); ValueError with one line."""
+    text = read_bounded_text(path, max_bytes=4096).strip()
+    if len(text) < MIN_CONTROL_TOKEN_CHARS or not all("!" <= c <= "~" for c in text):
+        raise ValueError(
+            f"{path}: a control token is at least {MIN_CONTROL_TOKEN_CHARS} visible ASCII "
+            "characters, no spaces"
+        )
+    return text
+
+
+def control_token(address: Address | None, token_file: str | None) -> str | None:
+    """The control API's token; ValueError when a non-loopback address has none."""
+    from netem.control import is_loopback
+
+    token = None if token_file is None else read_control_token(token_file)
+    if address is not None and token is None and not is_loopback(address.host):
+        raise ValueError(
+            f"--control {address} is not loopback: give --control-token-file FILE to expose the API"
+        )
+    return token
 
 
 def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,14 +176,22 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
         help="serve the HTTP/JSON control API here (e.g. 127.0.0.1:8474)",
     )
     parser.add_argument(
+        "--control-token-file",
+        default=None,
+        metavar="FILE",
+        help="require `Authorization: Bearer TOKEN` on every control request, TOKEN this file's "
+        f"content (at least {MIN_CONTROL_TOKEN_CHARS} visible ASCII characters); required when "
+        "--control is not a loopback address",
+    )
+    parser.add_argument(
         "--seed",
-        type=int,
+        type=bounded_int(0, MAX_SEED - 1),
         default=0,
         help="seed of the impairment draws (a profile's own `seed N` wins)",
     )
     parser.add_argument(
         "--max-datagram",
-        type=_positive_int,
+        type=bounded_int(1, MAX_UDP_PAYLOAD_BYTES),
         default=MAX_UDP_PAYLOAD_BYTES,
         metavar="BYTES",
         help=f"longest datagram forwarded; longer ones are dropped and counted "
@@ -127,21 +199,21 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--idle-timeout",
-        type=_positive_float,
+        type=bounded_float(0.0, MAX_IDLE_TIMEOUT_S),
         default=60.0,
         metavar="S",
         help="close a client's mapping after this long without traffic (default 60)",
     )
     parser.add_argument(
         "--max-clients",
-        type=_positive_int,
+        type=bounded_int(1, MAX_CLIENTS),
         default=4096,
         metavar="N",
         help="most concurrent client mappings (default 4096)",
     )
     parser.add_argument(
         "--spin-us",
-        type=int,
+        type=bounded_int(0, MAX_SPIN_US),
         default=DEFAULT_SPIN_NS // 1000,
         metavar="US",
         help="busy-wait this long before each release for precision "
@@ -167,6 +239,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_proxy_arguments(proxy)
     proxy.set_defaults(func=run_proxy_command)
+    one_line_errors(proxy)
 
     echo = subparsers.add_parser(
         "echo",
@@ -187,12 +260,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     echo.add_argument(
         "--max-datagram",
-        type=_positive_int,
-        default=65499,
+        type=bounded_int(1, MAX_ECHO_DATAGRAM_BYTES),
+        default=MAX_ECHO_DATAGRAM_BYTES,
         metavar="BYTES",
         help="drop longer datagrams (default 65499, room for the stamp)",
     )
     echo.set_defaults(func=run_echo_command)
+    one_line_errors(echo)
 
     measure = subparsers.add_parser(
         "measure",
@@ -210,7 +284,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     measure.add_argument("--peer", type=_address, required=True, metavar="H:P")
     measure.add_argument(
         "--rate",
-        type=_positive_float,
+        type=bounded_float(0.0, MAX_RATE_HZ),
         default=100.0,
         metavar="HZ",
         help="probes per second (default 100)",
@@ -223,11 +297,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="seconds of probing (default 10)",
     )
     measure.add_argument(
-        "--size", type=int, default=64, metavar="BYTES", help="probe size, at least 20 (default 64)"
+        "--size",
+        type=bounded_int(MIN_PROBE_BYTES, MAX_PROBE_BYTES),
+        default=64,
+        metavar="BYTES",
+        help=f"probe size, at least {MIN_PROBE_BYTES} (default 64)",
     )
     measure.add_argument(
         "--wait",
-        type=float,
+        type=bounded_float(0.0, MAX_MEASURE_WAIT_S, low_open=False),
         default=1.0,
         metavar="S",
         help="wait this long for late echoes after the last probe (default 1)",
@@ -236,6 +314,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", type=Path, default=None, metavar="FILE", help="write the t_s,delay_ms trace here"
     )
     measure.set_defaults(func=run_measure_command)
+    one_line_errors(measure)
 
 
 # -- proxy ----------------------------------------------------------------------
@@ -267,7 +346,12 @@ def run_proxy_command(args: argparse.Namespace) -> int:
         print(f"wiremote proxy: bad {which} profile: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return _run_loop(serve_proxy(config, args.control))
+        token = control_token(args.control, args.control_token_file)
+    except (ValueError, TraceError) as exc:
+        print(f"wiremote proxy: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _run_loop(serve_proxy(config, args.control, token))
     except KeyboardInterrupt:  # a second Ctrl-C while shutting down
         return 0
     except OSError as exc:  # e.g. the address is in use
@@ -283,7 +367,7 @@ def _fails(text: str) -> bool:
     return False
 
 
-async def serve_proxy(config: ProxyConfig, control: Address | None) -> int:
+async def serve_proxy(config: ProxyConfig, control: Address | None, token: str | None = None) -> int:
     """Run until SIGINT/SIGTERM; print the ready line on stdout and a summary on stderr."""
     from netem.control import ControlServer
 
@@ -292,7 +376,7 @@ async def serve_proxy(config: ProxyConfig, control: Address | None) -> int:
     server = None
     try:
         if control is not None:
-            server = ControlServer(proxy, control)
+            server = ControlServer(proxy, control, token)
             await server.start()
         ready = f"proxy ready: listen={proxy.listen_address} upstream={config.upstream}"
         if server is not None:
@@ -396,6 +480,9 @@ def run_measure_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"wiremote measure: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.out is not None and args.out.is_dir():
+        print(f"wiremote measure: --out {args.out} is a directory", file=sys.stderr)
+        return EXIT_USAGE
     prober = Prober(config)
 
     def request_stop(signum, frame):
@@ -411,7 +498,11 @@ def run_measure_command(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if args.out is not None:
-        rows = result.write_trace(args.out)
+        try:
+            rows = result.write_trace(args.out)
+        except OSError as exc:  # /dev/full, a directory, a read-only place
+            print(f"wiremote measure: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
         print(f"measure: wrote {rows} rows to {args.out}", file=sys.stderr)
     print(result.summary(), flush=True)
     return 0
@@ -428,4 +519,5 @@ def proxy_main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_proxy_arguments(parser)
+    one_line_errors(parser)
     return run_proxy_command(parser.parse_args(argv))

@@ -13,12 +13,22 @@ In the spirit of Toxiproxy's API, meant for loopback (`--control 127.0.0.1:PORT`
 
 One request per connection (the response says `Connection: close`). Malformed
 requests get a 4xx and are counted in `control_errors`; none can stop the proxy.
+
+Safe to expose: with a token (`--control-token-file`), every request needs
+`Authorization: Bearer TOKEN` (compared in constant time) or gets 401, counted in
+`control_unauthorized`. At most `MAX_CONNECTIONS` connections are served at once;
+beyond that a new one is closed at once, counted in `control_refused`. The request
+line, the head, the number of headers, the body and the body's JSON nesting are
+bounded (`MAX_REQUEST_LINE_BYTES`, `MAX_HEADER_BYTES`, `MAX_HEADERS`,
+`MAX_BODY_BYTES`, `MAX_JSON_DEPTH`): beyond them a 4xx, never a 500.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
+import ipaddress
 import json
 import logging
 
@@ -27,34 +37,59 @@ from netem.proxy import Address, UdpProxy
 
 log = logging.getLogger(__name__)
 
-MAX_HEADER_BYTES = 8192
+MAX_HEADER_BYTES = 8192  # request line and headers together
+MAX_REQUEST_LINE_BYTES = 2048
+MAX_HEADERS = 32
 MAX_BODY_BYTES = 65536
+MAX_JSON_DEPTH = 16  # {"netem": "..."} needs 1
+MAX_CONNECTIONS = 64  # served at once; more are closed without a reply
 REQUEST_TIMEOUT_S = 5.0
 
 _REASONS = {
     200: "OK",
     400: "Bad Request",
+    401: "Unauthorized",
     404: "Not Found",
     405: "Method Not Allowed",
     408: "Request Timeout",
     411: "Length Required",
     413: "Content Too Large",
+    414: "URI Too Long",
+    431: "Request Header Fields Too Large",
     500: "Internal Server Error",
 }
 
 
 class HttpError(Exception):
+    """A request answered with a 4xx: `status` and a one-line message."""
+
     def __init__(self, status: int, message: str):
         super().__init__(message)
         self.status = status
 
 
+def is_loopback(host: str) -> bool:
+    """Whether `host` names this machine only (127/8, ::1, localhost): no token needed there."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
+
+
 class ControlServer:
-    def __init__(self, proxy: UdpProxy, address: Address):
+    """The control API of one proxy; `token` None serves without authentication."""
+
+    def __init__(self, proxy: UdpProxy, address: Address, token: str | None = None):
         self.proxy = proxy
         self.address = address
         self.requests = 0
         self.errors = 0
+        self.unauthorized = 0
+        self.refused = 0  # connections closed at once, beyond MAX_CONNECTIONS
+        self.active = 0
+        self._expected = None if token is None else f"Bearer {token}".encode()
         self._server: asyncio.Server | None = None
 
     @property
@@ -73,18 +108,24 @@ class ControlServer:
             await self._server.wait_closed()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.active >= MAX_CONNECTIONS:
+            self.refused += 1
+            writer.transport.abort()  # no reply: a reply would cost what the cap saves
+            return
+        self.active += 1
         self.requests += 1
         try:
             try:
-                method, path, body = await asyncio.wait_for(_read_request(reader), REQUEST_TIMEOUT_S)
+                method, path, headers, body = await asyncio.wait_for(_read_request(reader), REQUEST_TIMEOUT_S)
+                self.authorize(headers)
                 status, payload = self.handle(method, path, body)
             except HttpError as exc:
                 status, payload = exc.status, {"error": str(exc)}
             except TimeoutError:
                 status, payload = 408, {"error": "request not complete in time"}
             except Exception as exc:  # a bug must not stop the proxy
-                log.exception("control request failed")
-                status, payload = 500, {"error": f"internal error: {exc}"}
+                log.error("control request failed: %s: %s", type(exc).__name__, exc)
+                status, payload = 500, {"error": f"internal error: {type(exc).__name__}"}
             if status >= 400:
                 self.errors += 1
             writer.write(_response(status, payload))
@@ -92,9 +133,19 @@ class ControlServer:
         except (ConnectionError, OSError):
             self.errors += 1
         finally:
+            self.active -= 1
             writer.close()
             with contextlib.suppress(ConnectionError, OSError):
                 await writer.wait_closed()
+
+    def authorize(self, headers: dict[str, str]) -> None:
+        """Raise a 401 unless the request carries the token (when there is one)."""
+        if self._expected is None:
+            return
+        given = headers.get("authorization", "").encode("latin-1", errors="replace")
+        if not hmac.compare_digest(given, self._expected):
+            self.unauthorized += 1
+            raise HttpError(401, "missing or wrong Authorization: Bearer token")
 
     def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict]:
         """Route one request; returns (status, JSON object). Raises HttpError for 4xx."""
@@ -119,6 +170,8 @@ class ControlServer:
             _allow(method, "GET")
             stats = self.proxy.stats()
             stats["control_errors"] = self.errors
+            stats["control_unauthorized"] = self.unauthorized
+            stats["control_refused"] = self.refused
             return 200, stats
         if path == "/reset":
             _allow(method, "POST")
@@ -132,25 +185,57 @@ def _allow(method: str, allowed: str) -> None:
         raise HttpError(405, f"use {allowed}")
 
 
+def json_depth(text: str) -> int:
+    """The deepest nesting of arrays and objects in JSON `text` (strings skipped)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for char in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth -= 1
+    return deepest
+
+
 def _json_field(body: bytes, name: str) -> str:
     try:
-        document = json.loads(body.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
+        text = body.decode("utf-8")
+    except UnicodeDecodeError:
+        raise HttpError(400, "body is not JSON (not UTF-8)") from None
+    if json_depth(text) > MAX_JSON_DEPTH:
+        raise HttpError(400, f"body nests JSON deeper than {MAX_JSON_DEPTH} levels")
+    try:
+        document = json.loads(text)
+    except (ValueError, RecursionError):
         raise HttpError(400, "body is not JSON") from None
     if not isinstance(document, dict) or not isinstance(document.get(name), str):
         raise HttpError(400, f'body must be a JSON object with a string "{name}"')
     return document[name]
 
 
-async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, bytes]:
+async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
     try:
         head = await reader.readuntil(b"\r\n\r\n")
     except asyncio.LimitOverrunError:
         raise HttpError(413, "request head too large") from None
     except asyncio.IncompleteReadError:
         raise HttpError(400, "incomplete request") from None
+    lines = head.decode("latin-1").split("\r\n")
+    if len(lines[0]) > MAX_REQUEST_LINE_BYTES:
+        raise HttpError(414, f"request line over {MAX_REQUEST_LINE_BYTES} bytes")
+    if len(lines) - 3 > MAX_HEADERS:  # the request line and the two empty lines that end the head
+        raise HttpError(431, f"over {MAX_HEADERS} headers")
     try:
-        lines = head.decode("latin-1").split("\r\n")
         method, target, version = lines[0].split(" ")
     except ValueError:
         raise HttpError(400, "malformed request line") from None
@@ -178,7 +263,7 @@ async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, bytes]:
         body = await reader.readexactly(length)
     except asyncio.IncompleteReadError:
         raise HttpError(400, "body shorter than Content-Length") from None
-    return method.upper(), target, body
+    return method.upper(), target, headers, body
 
 
 def _response(status: int, payload: dict) -> bytes:

@@ -15,7 +15,11 @@ Formats, detected from the content:
   every delay at 0, as netem sends a packet with a delay in the past at once.
 
 Loading reads a file, so results are cached by path, size and mtime; the rest of
-`netem` stays free of I/O.
+`netem` stays free of I/O. Every file `netem` reads goes through
+`read_bounded_bytes`: regular files only (a FIFO would block the proxy's event
+loop, `/dev/zero` would never end), checked with `os.stat` before opening and
+opened with O_NONBLOCK, at most `MAX_INPUT_BYTES`, not empty; a failure is one
+line naming the file.
 """
 
 from __future__ import annotations
@@ -23,13 +27,81 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 from dataclasses import dataclass
 
 import numpy as np
 
+# The largest file netem reads (a trace of a day at 1 kHz is about 20 MiB).
+MAX_INPUT_BYTES = 64 << 20
+
 
 class TraceError(ValueError):
     """A delay series that cannot be read."""
+
+
+class InputFileError(TraceError):
+    """A file that is not a readable, bounded, non-empty regular file."""
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def read_bounded_bytes(path: str, max_bytes: int | None = None) -> bytes:
+    """The content of the regular file `path`; raises InputFileError with one line.
+
+    Never blocks and never reads more than `max_bytes` (default MAX_INPUT_BYTES)
+    plus one byte to tell it is over."""
+    if max_bytes is None:
+        max_bytes = MAX_INPUT_BYTES
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError) as err:  # ValueError: a NUL in the name
+        raise InputFileError(f"cannot read {path}: {getattr(err, 'strerror', None) or err}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputFileError(f"cannot read {path}: {_kind(st.st_mode)}, expected a regular file")
+    if st.st_size > max_bytes:
+        raise InputFileError(f"cannot read {path}: {st.st_size} bytes, over the {max_bytes}-byte limit")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as err:
+        raise InputFileError(f"cannot read {path}: {err.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):  # replaced between stat and open
+            raise InputFileError(f"cannot read {path}: not a regular file")
+        chunks, total = [], 0
+        while total <= max_bytes:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+    except OSError as err:
+        raise InputFileError(f"cannot read {path}: {err.strerror}") from None
+    finally:
+        os.close(fd)
+    if total > max_bytes:
+        raise InputFileError(f"cannot read {path}: over the {max_bytes}-byte limit")
+    if total == 0:
+        raise InputFileError(f"cannot read {path}: the file is empty")
+    return b"".join(chunks)
+
+
+def read_bounded_text(path: str, max_bytes: int | None = None) -> str:
+    """`read_bounded_bytes` as text; binary content (a NUL byte) is refused."""
+    data = read_bounded_bytes(path, max_bytes)
+    if b"\0" in data:
+        raise InputFileError(f"cannot read {path}: binary content, expected text")
+    return data.decode("utf-8", errors="replace")
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,19 +126,21 @@ _CACHE: dict[tuple, DelaySeries] = {}
 
 
 def load_delay_series(path: str, interval_ms: float | None = None) -> DelaySeries:
+    """The delay series in file `path` (cached); raises TraceError with one line."""
     try:
         st = os.stat(path)
-    except OSError as err:
-        raise TraceError(f"cannot read {path}: {err.strerror}") from None
+    except (OSError, ValueError) as err:
+        raise TraceError(f"cannot read {path}: {getattr(err, 'strerror', None) or err}") from None
     key = (os.path.abspath(path), st.st_size, st.st_mtime_ns, interval_ms)
     series = _CACHE.get(key)
     if series is None:
+        text = read_bounded_text(path)
         try:
-            with open(path, encoding="utf-8", errors="replace") as f:
-                text = f.read()
-        except OSError as err:
-            raise TraceError(f"cannot read {path}: {err.strerror}") from None
-        series = parse_delay_series(text, interval_ms=interval_ms, source=path)
+            series = parse_delay_series(text, interval_ms=interval_ms, source=path)
+        except TraceError:
+            raise
+        except (ValueError, ArithmeticError, RecursionError, TypeError, MemoryError) as err:
+            raise TraceError(f"{path}: not a delay series ({type(err).__name__})") from None
         _CACHE[key] = series
     return series
 

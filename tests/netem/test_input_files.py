@@ -1,0 +1,118 @@
+"""Every file netem reads is read bounded and without blocking.
+
+A FIFO would block the proxy's event loop, /dev/zero would grow it without end, a
+directory or an empty or binary file is refused: one line naming the file, from
+the profile parser, the command line and `PUT /profile` alike.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from netem import ProfileError, parse_profile, traces
+from netem.control import ControlServer, HttpError
+from netem.proxy import Address, ProxyConfig, UdpProxy
+from netem.traces import InputFileError, load_delay_series, read_bounded_bytes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def bad_files(tmp_path):
+    """Name -> (path, the words the one-line error must contain)."""
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    empty = tmp_path / "empty.csv"
+    empty.write_bytes(b"")
+    binary = tmp_path / "garbage.bin"
+    binary.write_bytes(bytes(range(256)) * 16)
+    words = tmp_path / "words.csv"
+    words.write_text("no numbers here\nat all\n")
+    return {
+        "fifo": (str(fifo), "a FIFO"),
+        "dev_zero": ("/dev/zero", "a device"),
+        "directory": (str(tmp_path), "a directory"),
+        "empty": (str(empty), "empty"),
+        "binary": (str(binary), "binary"),
+        "garbage_text": (str(words), "no numeric rows"),
+        "missing": (str(tmp_path / "nowhere.csv"), "No such file"),
+    }
+
+
+NAMES = ["fifo", "dev_zero", "directory", "empty", "binary", "garbage_text", "missing"]
+
+
+def _profiles(path: str) -> list[str]:
+    return [f"trace {path}", f"delay 5ms 1ms distribution empirical {path}", f"service trace {path}"]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_bad_file_in_a_profile_is_one_line_naming_it(bad_files, name):
+    path, words = bad_files[name]
+    for text in _profiles(path):
+        with pytest.raises(ProfileError) as caught:
+            parse_profile(text)
+        message = str(caught.value)
+        assert words in message and path in message and "\n" not in message, message
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_bad_file_in_put_profile_is_a_400(bad_files, name):
+    path, words = bad_files[name]
+    server = ControlServer(UdpProxy(ProxyConfig(Address("127.0.0.1", 0), Address("127.0.0.1", 9))), None)
+    with pytest.raises(HttpError) as caught:
+        server.handle("PUT", "/profile/up", json.dumps({"netem": f"trace {path}"}).encode())
+    assert caught.value.status == 400 and words in str(caught.value)
+    assert server.proxy.profiles() == {"up": "", "down": ""}
+
+
+@pytest.mark.parametrize("name", ["fifo", "dev_zero", "binary"])
+def test_a_bad_file_on_the_command_line_exits_2_with_one_line(bad_files, name):
+    path, words = bad_files[name]
+    args = [sys.executable, "-m", "netem", "--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9"]
+    result = subprocess.run(
+        [*args, "--netem", f"delay 1ms trace {path}"], cwd=ROOT, capture_output=True, text=True, timeout=30
+    )
+    assert result.returncode == 2 and result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0] and "Traceback" not in result.stderr, result.stderr
+
+
+def test_the_size_cap_is_checked_before_reading(tmp_path, monkeypatch):
+    big = tmp_path / "big.csv"
+    big.write_text("t_s,delay_ms\n" + "".join(f"{i},{i % 7}\n" for i in range(100)))
+    monkeypatch.setattr(traces, "MAX_INPUT_BYTES", 200)
+    with pytest.raises(InputFileError, match="over the 200-byte limit"):
+        read_bounded_bytes(str(big))
+    with pytest.raises(ProfileError, match="over the 200-byte limit"):
+        parse_profile(f"trace {big}")
+    monkeypatch.setattr(traces, "MAX_INPUT_BYTES", 1 << 20)
+    assert len(load_delay_series(str(big))) == 100
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        '{"timestamp": 1' + "0" * 40 + ', "payload": {"src_timestamp_ns": 1}}\n',  # int64 overflow
+        "[" * 100_000 + "\n",  # not JSON lines, not columns
+        '{"a": ' * 50_000 + "\n",  # deep nesting
+    ],
+)
+def test_garbage_content_is_one_line_never_a_traceback(tmp_path, content):
+    path = tmp_path / "trace.txt"
+    path.write_text(content)
+    with pytest.raises(ProfileError) as caught:
+        parse_profile(f"trace {path}")
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_a_good_file_still_loads(tmp_path):
+    path = tmp_path / "ok.csv"
+    path.write_text("t_s,delay_ms\n0,5\n0.01,6\n")
+    assert parse_profile(f"trace {path}").trace.path == str(path)
