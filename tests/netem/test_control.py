@@ -148,3 +148,24 @@ def test_the_proxy_survives_bad_http_and_counts_it(control_proxy):
 def control_proxy():
     with Reflector() as upstream, ProxyProcess(upstream.port) as proxy:
         yield proxy
+
+
+def test_with_a_token_only_authorised_requests_are_served(tmp_path):
+    token = "a1b2c3d4e5f6a7b8c9d0e1f2a3b4c5d6"
+    token_file = tmp_path / "control.token"
+    token_file.write_text(token + "\n")
+    auth = {"Authorization": f"Bearer {token}"}
+    with (
+        Reflector() as upstream,
+        ProxyProcess(upstream.port, "--netem", "delay 1ms", "--control-token-file", str(token_file)) as proxy,
+    ):
+        denied = proxy.request("PUT", "/profile/up", {"netem": "loss 100%"})
+        wrong = proxy.request("GET", "/stats", headers={"Authorization": "Bearer " + "0" * 32})
+        with contextlib.closing(client_socket()) as sock:
+            _, _, rtt = run_probes(sock, proxy.port, 20, 200)
+        profile = proxy.request("GET", "/profile", headers=auth)
+        stats = proxy.request("GET", "/stats", headers=auth)
+    assert denied[0] == 401 and wrong[0] == 401 and "Bearer" in denied[1]["error"]
+    assert len(rtt) == 20  # the denied PUT of loss 100% changed nothing
+    assert profile == (200, {"up": "delay 1ms", "down": "delay 1ms"})
+    assert stats[0] == 200 and stats[1]["control_unauthorized"] == 2

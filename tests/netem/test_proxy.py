@@ -111,11 +111,11 @@ class ProxyProcess:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def request(self, method: str, path: str, body: dict | str | None = None):
+    def request(self, method: str, path: str, body: dict | str | None = None, headers: dict | None = None):
         conn = http.client.HTTPConnection(LOCALHOST, self.control_port, timeout=5)
         try:
             payload = body if isinstance(body, str) or body is None else json.dumps(body)
-            conn.request(method, path, body=payload)
+            conn.request(method, path, body=payload, headers=headers or {})
             response = conn.getresponse()
             return response.status, json.loads(response.read())
         finally:
@@ -361,6 +361,50 @@ def test_garbage_and_oversize_datagrams_are_counted_and_harmless():
     assert stats["up"]["received"] == 6 + 20
     assert len(rtt) == 20
     assert code == 0
+
+
+def test_a_full_client_table_evicts_the_idlest_and_a_new_client_gets_in():
+    # 4,200 source ports (sockets on 127.0.0.1, bound to port 0) against the default
+    # 4,096 mappings: the table fills, the idlest go, and a client that comes after
+    # (a restarted node: a new port) still gets through. The proxy holds a socket
+    # per mapping, so both processes need about 4,300 descriptors.
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    needed = 4_200 + 300
+    if hard != resource.RLIM_INFINITY and hard < needed:
+        pytest.skip(f"needs {needed} file descriptors, the hard limit is {hard}")
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, needed), hard))
+    flood: list[socket.socket] = []
+    # Created first, so its descriptor stays below select()'s limit; it sends only after the flood.
+    late_client = client_socket()
+    try:
+        with Reflector() as upstream, ProxyProcess(upstream.port) as proxy:
+            for _ in range(4_200):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                flood.append(sock)
+                sock.bind((LOCALHOST, 0))
+                sock.sendto(b"spoof", (LOCALHOST, proxy.port))
+                if len(flood) % 500 == 0:
+                    time.sleep(0.05)  # let the proxy keep up; its receive buffer is bounded
+            time.sleep(0.5)
+            full = proxy.stats()
+            _, _, rtt = run_probes(late_client, proxy.port, 20, 200)
+            after = proxy.stats()
+            code = proxy.stop()
+    finally:
+        late_client.close()
+        for sock in flood:
+            sock.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    assert full["mappings"] == 4_096
+    assert full["evicted_mappings"] == full["up"]["received"] - 4_096 > 0
+    assert "too_many_clients" not in full["up"]["dropped"]
+    assert len(rtt) == 20  # the new client is not locked out
+    assert after["evicted_mappings"] == full["evicted_mappings"] + 1
+    assert after["events_logged"]["mapping_evicted"] == after["evicted_mappings"]
+    assert code == 0 and "Traceback" not in proxy.stderr
+    assert proxy.stderr.count("mapping_evicted") <= 6  # rate-limited: the first five, then 1 in 1000
 
 
 # -- command line -------------------------------------------------------------------------
