@@ -19,10 +19,11 @@ test: lint
 	$(BIN)/python -m pytest -q
 
 # The build context of the image (Dockerfile): wiremote's wheel and its dependencies', and a key
-# for the compose secret if there is none. Then: docker compose up.
+# and a control token for the compose secrets if there are none. Then: docker compose up.
 wheels: $(STAMP)
 	$(BIN)/python deploy/wheels.py wheels
 	test -s deploy/wiremote.key || $(BIN)/python -c "import secrets; print(secrets.token_hex(32))" > deploy/wiremote.key
+	test -s deploy/wiremote.control-token || $(BIN)/python -c "import secrets; print(secrets.token_hex(32))" > deploy/wiremote.control-token
 
 # A long soak with the default fault schedule (10 minutes of faults and recoveries).
 soak: $(STAMP)

@@ -15,6 +15,12 @@
 #   WIREMOTE_CONFIG    the experiment's TOML (default deploy/compose.toml), mounted read-only
 #   WIREMOTE_KEY_FILE  the shared HMAC key, a compose secret (default deploy/wiremote.key,
 #                      written by `make wheels` if missing)
+#   WIREMOTE_CONTROL_TOKEN_FILE  the link proxies' control API bearer token, a compose secret
+#                      (default deploy/wiremote.control-token, written by `make wheels` if missing)
+#
+# The link proxies' control APIs listen on their own fixed address on the network only
+# (198.18.7.250:8474 camera-controller, 198.18.7.251:8475 controller-robot; no port is
+# published on the host) and need "Authorization: Bearer <the token>".
 #   WIREMOTE_IMAGE, WIREMOTE_BASE  the image's name and the base it is built on
 
 x-service: &service
@@ -44,7 +50,12 @@ services:
     <<: *service
     command: [link, controller_robot, --config, /etc/wiremote/config.toml,
               --out, "/runs/${WIREMOTE_RUN:-default}", --duration, "${WIREMOTE_UPTIME:-45}",
-              --listen, "0.0.0.0:9011", --upstream, "robot:9003", --control, "0.0.0.0:8475"]
+              --listen, "0.0.0.0:9011", --upstream, "robot:9003", --control, "198.18.7.251:8475",
+              --control-token-file, /run/secrets/wiremote_control_token]
+    secrets: [wiremote_key, wiremote_control_token]
+    networks:
+      wiremote:
+        ipv4_address: 198.18.7.251
     depends_on: [robot]
 
   controller:
@@ -58,7 +69,12 @@ services:
     <<: *service
     command: [link, camera_controller, --config, /etc/wiremote/config.toml,
               --out, "/runs/${WIREMOTE_RUN:-default}", --duration, "${WIREMOTE_UPTIME:-45}",
-              --listen, "0.0.0.0:9010", --upstream, "controller:9001", --control, "0.0.0.0:8474"]
+              --listen, "0.0.0.0:9010", --upstream, "controller:9001", --control, "198.18.7.250:8474",
+              --control-token-file, /run/secrets/wiremote_control_token]
+    secrets: [wiremote_key, wiremote_control_token]
+    networks:
+      wiremote:
+        ipv4_address: 198.18.7.250
     depends_on: [controller]
 
   camera:
@@ -80,6 +96,7 @@ networks:
     ipam:
       config:
         - subnet: 198.18.7.0/24  # benchmarking range (RFC 2544): never routed anywhere
+          ip_range: 198.18.7.0/25  # dynamic addresses: below the link proxies' fixed .250 and .251
 
 volumes:
   runs:
@@ -87,3 +104,5 @@ volumes:
 secrets:
   wiremote_key:
     file: ${WIREMOTE_KEY_FILE:-./deploy/wiremote.key}
+  wiremote_control_token:
+    file: ${WIREMOTE_CONTROL_TOKEN_FILE:-./deploy/wiremote.control-token}

@@ -87,6 +87,9 @@ class System:
         self.config = config
         self.out = Path(out)
         self.key = key or secrets.token_hex(32)
+        # The proxies' control API token: fresh for each run, in a file only the user can read.
+        self.control_token = secrets.token_hex(32)
+        self.control_token_file = self.out / "control.token"
         self.extra = extra or {}  # per-process extra arguments, e.g. {"robot": ["--spin-us", "100"]}
         self.procs: dict[str, subprocess.Popen] = {}
         self.go_ns: int | None = None
@@ -114,6 +117,9 @@ class System:
         self.out.mkdir(parents=True, exist_ok=True)
         config_file = self.out / "config.toml"
         config_file.write_text(tomli_w.dumps(self.config.as_tree()))
+        fd = os.open(self.control_token_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(self.control_token + "\n")
         names = (*NODES, "truth", *PROXY_OF.values())
         self.ports = dict(zip(names, free_ports(len(names)), strict=True))
         p = self.ports
@@ -128,7 +134,8 @@ class System:
                 proxy,
                 ["proxy", "--listen", at(proxy), "--upstream", at(receiver),
                  "--netem", c.link(link), "--netem-down", c.link(REVERSE_OF[link]),
-                 "--seed", str(proxy_seed(c["seed"], link))],
+                 "--seed", str(proxy_seed(c["seed"], link)),
+                 "--control-token-file", str(self.control_token_file)],
             )  # fmt: skip
         common = ["--config", str(config_file), "--out", str(self.out)]
         self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth")])

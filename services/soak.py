@@ -165,9 +165,11 @@ class Schedule:
 # --- the control API and /proc --------------------------------------------------------------------
 
 
-def http(method: str, port: int, path: str, body: dict | None = None) -> dict:
+def http(method: str, port: int, path: str, body: dict | None = None, token: str | None = None) -> dict:
+    """One control API request to the proxy on loopback `port`, with the bearer `token`."""
     data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=data, method=method)
+    headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=data, method=method, headers=headers)
     with urllib.request.urlopen(req, timeout=HTTP_TIMEOUT_S) as resp:
         return json.loads(resp.read())
 
@@ -227,11 +229,11 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     unexpected: list[str] = []
 
     def proxy_stats() -> dict:
-        return {link: http("GET", port, "/stats") for link, port in ports.items()}
+        return {link: http("GET", port, "/stats", token=system.control_token) for link, port in ports.items()}
 
     def set_profile(link: str, direction: str, text: str) -> None:
         for d in ("up", "down") if direction == "both" else (direction,):
-            http("PUT", ports[link], f"/profile/{d}", {"netem": text})
+            http("PUT", ports[link], f"/profile/{d}", {"netem": text}, system.control_token)
 
     wall0 = time.perf_counter()
     with system:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import tomli_w
 
-from netem.cli import _run_loop, _wait_for_signal
+from netem.cli import _run_loop, _wait_for_signal, control_token
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, ProxyConfig, UdpProxy
 from services.base import address, resolve_udp
@@ -51,7 +51,12 @@ def link_main(args: argparse.Namespace, config: Config) -> int:
         print(f"wiremote link: bad profile: {e}", file=sys.stderr)
         return 2
     try:
-        return _run_loop(_serve_link(args, config, up, down))
+        token = control_token(args.control, args.control_token_file)
+    except ValueError as e:  # a TraceError (unreadable token file) is a ValueError too
+        print(f"wiremote link: {e}", file=sys.stderr)
+        return 2
+    try:
+        return _run_loop(_serve_link(args, config, up, down, token))
     except TimeoutError:
         print(f"wiremote link: cannot resolve {args.upstream}", file=sys.stderr)
         return 1
@@ -60,7 +65,7 @@ def link_main(args: argparse.Namespace, config: Config) -> int:
         return 1
 
 
-async def _serve_link(args, config: Config, up, down) -> int:
+async def _serve_link(args, config: Config, up, down, token: str | None = None) -> int:
     from netem.control import ControlServer
 
     started = time.monotonic()
@@ -80,7 +85,7 @@ async def _serve_link(args, config: Config, up, down) -> int:
     server = None
     try:
         if args.control is not None:
-            server = ControlServer(proxy, args.control)
+            server = ControlServer(proxy, args.control, token)
             await server.start()
         control = f" control={server.bound_address}" if server else ""
         print(
@@ -179,6 +184,12 @@ def register(subparsers, add_run_options) -> None:
     p.add_argument("--listen", type=address, required=True, metavar="H:P", help="where the sender sends")
     p.add_argument("--upstream", type=address, required=True, metavar="H:P", help="the receiver")
     p.add_argument("--control", type=address, default=None, metavar="H:P", help="serve the control API here")
+    p.add_argument(
+        "--control-token-file",
+        default=None,
+        metavar="FILE",
+        help="the control API's bearer token (required when --control is not a loopback address)",
+    )
     p.set_defaults(func=link_main)
 
     c = subparsers.add_parser(

@@ -137,9 +137,12 @@ def test_compose_runs_the_experiment_and_leaves_nothing(tmp_path):
 
     key = tmp_path / "key"
     key.write_text(secrets.token_hex(32) + "\n")
+    control_token = tmp_path / "control-token"
+    control_token.write_text(secrets.token_hex(32) + "\n")
     env = _env(
         WIREMOTE_IMAGE=image,
         WIREMOTE_KEY_FILE=str(key),
+        WIREMOTE_CONTROL_TOKEN_FILE=str(control_token),
         WIREMOTE_DURATION=str(DURATION_S),
         WIREMOTE_UPTIME=str(UPTIME_S),
         WIREMOTE_RUN="compose-test",
