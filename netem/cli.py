@@ -46,9 +46,10 @@ direction is one link shared by all clients. Packets are released by a
 dedicated thread that sleeps until shortly before each due time and spins the
 rest (--spin-us), so releases are precise to tens of microseconds.
 
-Datagrams longer than --max-datagram are dropped and counted; so are datagrams
-from new clients beyond --max-clients. Mappings idle (no traffic either way)
-for --idle-timeout seconds are closed.
+Datagrams longer than --max-datagram are dropped and counted. A new client
+beyond --max-clients takes the place of the idlest mapping (counted in
+evicted_mappings). Mappings idle (no traffic either way) for --idle-timeout
+seconds are closed.
 
 With --control H:P (loopback by default: ":8474" is 127.0.0.1:8474), an HTTP/JSON
 API; --control-token-file FILE makes every request need "Authorization: Bearer

@@ -14,8 +14,10 @@ the `ReleaseScheduler` thread, which sends them with the sockets' own `sendto`
 at the due time (see netem.scheduler for why not asyncio timers).
 
 Bad input from the network never raises out of `datagram_received`: oversize
-datagrams, datagrams beyond `max_clients`, send errors and ICMP errors are
-dropped, counted by reason in the direction's statistics, and logged (rate-limited).
+datagrams, send errors and ICMP errors are dropped, counted by reason in the
+direction's statistics, and logged (rate-limited, one line, no traceback). A new
+client in a full table (`max_clients`) evicts the idlest mapping, so a restarted
+node always gets in.
 """
 
 from __future__ import annotations
