@@ -8,9 +8,13 @@ from dataclasses import dataclass
 from wiremote.model.kinematics import Pose, RobotParams, wrap_angle
 from wiremote.model.slip import BinnedErrorModel
 
+__all__ = ["ControlGains", "ControlLaw"]
+
 
 @dataclass(frozen=True)
 class ControlGains:
+    """The tuning of steps 4 and 5: when to rotate in place (rad) and how far ahead to aim (mm)."""
+
     theta_threshold_rad: float = math.pi / 4  # beyond this heading error, rotate in place
     lookahead_mm: float = 40.0  # how far ahead on the path the target lies (step 4)
 
@@ -23,7 +27,7 @@ class ControlLaw:
     (vl, vr) = (K − A·K·W, K + A·K·W). tests/test_control.py proves convergence.
     """
 
-    def __init__(self, robot: RobotParams, gains: ControlGains):
+    def __init__(self, robot: RobotParams, gains: ControlGains) -> None:
         self.robot = robot
         self.gains = gains
 

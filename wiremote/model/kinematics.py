@@ -13,9 +13,13 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+__all__ = ["Pose", "RobotParams", "integrate", "step_pose", "wrap_angle"]
+
 
 @dataclass(frozen=True)
 class RobotParams:
+    """The robot's geometry (mm), control period (ms), speed limit (mm/s) and watchdog (ms)."""
+
     wheel_base_mm: float = 14.0  # W: distance between the two wheels
     alpha_mm_s: float = 271.0  # α: the control law's speed parameter
     tick_ms: float = 10.0  # robot integration / control period
@@ -24,10 +28,13 @@ class RobotParams:
 
     @property
     def tick_s(self) -> float:
+        """The control period in seconds."""
         return self.tick_ms / 1000.0
 
 
 class Pose(NamedTuple):
+    """A planar pose: position (mm) and heading (rad, counter-clockwise from +x)."""
+
     x_mm: float
     y_mm: float
     theta_rad: float

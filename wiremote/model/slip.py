@@ -18,6 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = [
+    "PRIOR_SLIP",
+    "WORLD_SLIP",
+    "BinnedErrorModel",
+    "SlipTable",
+    "WorldSlip",
+    "apply_error",
+    "estimate_slip",
+]
+
 
 @dataclass(frozen=True)
 class SlipTable:
@@ -38,9 +48,11 @@ class SlipTable:
 
     @property
     def bins(self) -> int:
+        """The number of commanded-speed bins."""
         return len(self.mean_mm_s)
 
     def bin_of(self, commanded_mm_s: float) -> int:
+        """The bin of a commanded speed (mm/s), chosen by its magnitude."""
         return bisect.bisect_right(self.edges_mm_s, abs(commanded_mm_s))
 
 
@@ -64,7 +76,7 @@ class WorldSlip:
     default) makes the error persist long enough to be learned.
     """
 
-    def __init__(self, table: SlipTable, interval_s: float, rng: np.random.Generator):
+    def __init__(self, table: SlipTable, interval_s: float, rng: np.random.Generator) -> None:
         self.table = table
         self.interval_s = interval_s
         self.rng = rng
@@ -83,6 +95,7 @@ class WorldSlip:
         return self._errors
 
     def actual_speeds(self, t_s: float, left_mm_s: float, right_mm_s: float) -> tuple[float, float]:
+        """The real (left, right) wheel speeds (mm/s) for commanded ones at time t_s."""
         left_errors, right_errors = self.errors_at(t_s)
         bin_of = self.table.bin_of
         return (
@@ -99,7 +112,7 @@ class BinnedErrorModel:
     least `forgetting`, so the model keeps following a slip that changes.
     """
 
-    def __init__(self, prior: SlipTable, forgetting: float = 0.2, prior_weight: float = 2.0):
+    def __init__(self, prior: SlipTable, forgetting: float = 0.2, prior_weight: float = 2.0) -> None:
         self.table = prior
         self.forgetting = forgetting
         self.prior_weight = prior_weight
@@ -124,6 +137,7 @@ class BinnedErrorModel:
             self.version += 1
 
     def update(self, wheel: int, bin_index: int, error_mm_s: float) -> None:
+        """Fold one observed error (mm/s) of a wheel (0 left, 1 right) in a bin into its estimate."""
         weight = self.weight[wheel][bin_index] + 1.0
         gain = max(1.0 / weight, self.forgetting)
         mean = self.mean_mm_s[wheel][bin_index]

@@ -9,39 +9,60 @@ from __future__ import annotations
 import bisect
 import csv
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from wiremote.model.kinematics import Pose
 
+__all__ = [
+    "SAMPLE_SPACING_MM",
+    "ReferencePath",
+    "TargetSelector",
+    "TrajectorySpec",
+    "circle",
+    "figure_eight",
+    "line",
+    "polyline",
+    "waypoints_from_csv",
+]
+
 SAMPLE_SPACING_MM = 1.0
+
+# A closed curve's (x, y) coordinates (mm) at parameters t in [0, 2π).
+Curve = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
 
 
 class ReferencePath:
-    def __init__(self, points_mm: np.ndarray, closed: bool, name: str):
+    """A reference path: a polyline (mm) with its cumulative arc length, open or closed."""
+
+    def __init__(self, points_mm: ArrayLike, closed: bool, name: str) -> None:
         points = np.asarray(points_mm, dtype=float)
         if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
             raise ValueError("a path needs at least two (x, y) points")
         if closed and np.hypot(*(points[0] - points[-1])) > 1e-9:
             points = np.vstack([points, points[:1]])
-        self.points_mm = points
+        self.points_mm: NDArray[np.float64] = points
         self.closed = closed
         self.name = name
         steps = np.hypot(*np.diff(points, axis=0).T)
-        self.s_mm = np.concatenate([[0.0], np.cumsum(steps)])
+        self.s_mm: NDArray[np.float64] = np.concatenate([[0.0], np.cumsum(steps)])
         self.length_mm = float(self.s_mm[-1])
         # Plain lists for the per-tick scalar lookups: numpy scalars are slow one at a time.
-        self._xs = points[:, 0].tolist()
-        self._ys = points[:, 1].tolist()
-        self._s = self.s_mm.tolist()
+        self._xs: list[float] = points[:, 0].tolist()
+        self._ys: list[float] = points[:, 1].tolist()
+        self._s: list[float] = self.s_mm.tolist()
 
     def start_pose(self) -> Pose:
+        """The pose at the path's start, heading along its first segment."""
         (x0, y0), (x1, y1) = self.points_mm[0], self.points_mm[1]
         return Pose(float(x0), float(y0), math.atan2(y1 - y0, x1 - x0))
 
     def point_at(self, s_mm: float) -> tuple[float, float]:
+        """The point (mm) at arc length s_mm: wrapped on a closed path, clamped on an open one."""
         if self.closed:
             s_mm %= self.length_mm
         else:
@@ -108,7 +129,9 @@ class ReferencePath:
         i = bisect.bisect_right(self._s, s_mm) - 1
         return min(max(i, 0), len(self._s) - 2)
 
-    def cross_track_mm(self, xy_mm: np.ndarray, coarse_step: int = 8, candidates: int = 4) -> np.ndarray:
+    def cross_track_mm(
+        self, xy_mm: ArrayLike, coarse_step: int = 8, candidates: int = 4
+    ) -> NDArray[np.float64]:
         """Distance from each point to the nearest point of the whole path (vectorised).
 
         Brute force over every segment costs points × segments; instead find the
@@ -147,23 +170,25 @@ class ReferencePath:
             out[start : start + 2048] = np.sqrt((r * r).sum(axis=2).min(axis=1))
         return out
 
-    def cross_track_brute_mm(self, xy_mm: np.ndarray) -> np.ndarray:
+    def cross_track_brute_mm(self, xy_mm: ArrayLike) -> NDArray[np.float64]:
         """The same by brute force over every segment (for tests)."""
         xy = np.asarray(xy_mm, dtype=float).reshape(-1, 2)
         a, d = self.points_mm[:-1], np.diff(self.points_mm, axis=0)
         seg2 = np.maximum((d * d).sum(axis=1), 1e-12)
         f = np.clip(((xy[:, None, :] - a) * d).sum(axis=2) / seg2, 0.0, 1.0)
         r = a + f[..., None] * d - xy[:, None, :]
-        return np.sqrt((r * r).sum(axis=2).min(axis=1))
+        distance_mm: NDArray[np.float64] = np.sqrt((r * r).sum(axis=2).min(axis=1))
+        return distance_mm
 
 
-def _sampled(curve, length_estimate_mm: float) -> np.ndarray:
+def _sampled(curve: Curve, length_estimate_mm: float) -> NDArray[np.float64]:
     n = max(64, int(length_estimate_mm / SAMPLE_SPACING_MM))
     t = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
     return np.column_stack(curve(t))
 
 
 def line(length_mm: float = 2000.0) -> ReferencePath:
+    """A straight open path along +x from the origin."""
     n = max(2, int(length_mm / SAMPLE_SPACING_MM) + 1)
     return ReferencePath(np.column_stack([np.linspace(0, length_mm, n), np.zeros(n)]), False, "line")
 
@@ -180,7 +205,7 @@ def figure_eight(size_mm: float = 300.0) -> ReferencePath:
     return ReferencePath(pts, True, "figure8")
 
 
-def polyline(waypoints_mm, closed: bool = False, name: str = "polyline") -> ReferencePath:
+def polyline(waypoints_mm: ArrayLike, closed: bool = False, name: str = "polyline") -> ReferencePath:
     """Straight segments through waypoints, resampled every SAMPLE_SPACING_MM."""
     wp = np.asarray(waypoints_mm, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) < 2:
@@ -196,7 +221,7 @@ def polyline(waypoints_mm, closed: bool = False, name: str = "polyline") -> Refe
     return ReferencePath(np.vstack(pieces), closed, name)
 
 
-def waypoints_from_csv(path: str | FilePath) -> np.ndarray:
+def waypoints_from_csv(path: str | FilePath) -> NDArray[np.float64]:
     """Waypoints from a CSV of x_mm,y_mm (a header line is allowed)."""
     rows = []
     with open(path, newline="") as f:
@@ -209,11 +234,13 @@ def waypoints_from_csv(path: str | FilePath) -> np.ndarray:
                 if n == 1:
                     continue  # header
                 raise ValueError(f"{path}:{n}: expected x_mm,y_mm, got {row!r}") from None
-    return np.asarray(rows)
+    return np.asarray(rows, dtype=float)
 
 
 @dataclass(frozen=True)
 class TrajectorySpec:
+    """A reference path as configured: its kind and size (mm), or its waypoints or CSV file."""
+
     kind: str = "figure8"  # line | circle | figure8 | polyline | csv
     size_mm: float = 300.0  # circle radius, figure-eight half-width, line length
     waypoints_mm: tuple[tuple[float, float], ...] = ()
@@ -221,6 +248,7 @@ class TrajectorySpec:
     closed: bool = False
 
     def build(self) -> ReferencePath:
+        """The path this spec describes."""
         if self.kind == "line":
             return line(self.size_mm)
         if self.kind == "circle":
@@ -237,17 +265,19 @@ class TrajectorySpec:
 class TargetSelector:
     """Step 4: the point `lookahead_mm` ahead of the robot's progress along the path."""
 
-    def __init__(self, path: ReferencePath, lookahead_mm: float, search_window_mm: float = 60.0):
+    def __init__(self, path: ReferencePath, lookahead_mm: float, search_window_mm: float = 60.0) -> None:
         self.path = path
         self.lookahead_mm = lookahead_mm
         self.search_window_mm = search_window_mm
         self.progress_mm = 0.0
 
     def target_for(self, pose: Pose) -> tuple[float, float]:
+        """The target point (mm) for a pose; advances the progress along the path."""
         s = self.path.project_near(pose.x_mm, pose.y_mm, self.progress_mm, self.search_window_mm)
         # Progress only moves forward: a robot thrown back does not re-run the lap.
         self.progress_mm = max(self.progress_mm, s)
         return self.path.point_at(self.progress_mm + self.lookahead_mm)
 
     def finished(self) -> bool:
+        """Whether the robot has reached the end of an open path (never, on a closed one)."""
         return not self.path.closed and self.progress_mm >= self.path.length_mm - 1.0

@@ -9,9 +9,13 @@ from __future__ import annotations
 from wiremote.model.kinematics import Pose, RobotParams, step_pose
 from wiremote.model.slip import WorldSlip
 
+__all__ = ["World"]
+
 
 class World:
-    def __init__(self, robot: RobotParams, start: Pose, slip: WorldSlip, start_ns: int = 0):
+    """The robot's true pose and wheel speeds over time (ns), with the world's slip applied."""
+
+    def __init__(self, robot: RobotParams, start: Pose, slip: WorldSlip, start_ns: int = 0) -> None:
         self.robot = robot
         self.slip = slip
         self.pose = start

@@ -1,0 +1,105 @@
+"""Every public class and function of the pure packages says what it is (DESIGN.md §2's core).
+
+Public names: a module's `__all__`, else its non-underscore classes and functions defined in it;
+of a public class, the non-underscore methods and properties defined in its body.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import pkgutil
+from types import ModuleType
+
+import pytest
+
+# The packages (or single modules) held to the rule.
+DOCUMENTED = ["wiremote.topology", "wiremote.model", "netem"]
+# Held to it once their current rewrite lands: move a name from here to DOCUMENTED.
+DOCUMENTED_LATER = ["wiremote.nodes", "wiremote.wire", "wiremote.sim"]
+
+
+def _modules(name: str) -> list[ModuleType]:
+    root = importlib.import_module(name)
+    found = [root]
+    if hasattr(root, "__path__"):
+        for info in pkgutil.walk_packages(root.__path__, prefix=f"{name}."):
+            if info.name.rsplit(".", 1)[-1] != "__main__":
+                found.append(importlib.import_module(info.name))
+    return found
+
+
+def _documented(obj: object) -> bool:
+    # A class's own docstring only (`__doc__` is looked up on the class alone, never its bases).
+    doc = vars(obj).get("__doc__") if isinstance(obj, type) else getattr(obj, "__doc__", None)
+    if not doc or not doc.strip():
+        return False
+    # dataclasses and NamedTuples make up a docstring from their signature when they have none.
+    return not (isinstance(obj, type) and doc.startswith(f"{obj.__name__}("))
+
+
+def _public(module: ModuleType) -> dict[str, object]:
+    names = getattr(module, "__all__", None)
+    if names is not None:
+        return {name: getattr(module, name) for name in names}
+    return {
+        name: obj
+        for name, obj in vars(module).items()
+        if not name.startswith("_")
+        and (inspect.isclass(obj) or inspect.isfunction(obj))
+        and obj.__module__ == module.__name__
+    }
+
+
+def undocumented(package: str) -> list[str]:
+    """The qualified names of the public classes, functions and methods without a docstring."""
+    missing: set[str] = set()
+    for module in _modules(package):
+        for obj in _public(module).values():
+            if not (inspect.isclass(obj) or inspect.isfunction(obj)):
+                continue  # constants document themselves by a comment
+            home = f"{obj.__module__}.{obj.__qualname__}"
+            if not _documented(obj):
+                missing.add(home)
+            if inspect.isclass(obj):
+                for attr, member in vars(obj).items():
+                    if attr.startswith("_"):
+                        continue
+                    if isinstance(member, staticmethod | classmethod):
+                        member = member.__func__
+                    if (inspect.isfunction(member) or isinstance(member, property)) and not _documented(
+                        member
+                    ):
+                        missing.add(f"{home}.{attr}")
+    return sorted(missing)
+
+
+@pytest.mark.parametrize("package", DOCUMENTED)
+def test_public_names_have_docstrings(package: str) -> None:
+    missing = undocumented(package)
+    assert not missing, f"{len(missing)} public names of {package} lack a docstring:\n" + "\n".join(missing)
+
+
+def test_the_rule_can_fail() -> None:
+    class Bare:
+        def method(self) -> None:
+            pass
+
+    assert not _documented(Bare)
+    assert not _documented(Bare.method)
+    from dataclasses import dataclass
+
+    @dataclass
+    class Record:
+        x_mm: float
+
+    assert not _documented(Record)
+
+
+def test_model_package_reexports_each_module_all() -> None:
+    import wiremote.model
+
+    modules = [m for m in _modules("wiremote.model") if m is not wiremote.model]
+    expected = sorted(name for m in modules for name in m.__all__)
+    assert sorted(wiremote.model.__all__) == expected
+    assert all(getattr(wiremote.model, name) is getattr(m, name) for m in modules for name in m.__all__)
