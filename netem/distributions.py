@@ -26,30 +26,39 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from statistics import NormalDist
+from typing import overload
 
 import numpy as np
+from numpy.typing import NDArray
 
 SQRT2 = math.sqrt(2.0)
 _STANDARD_NORMAL = NormalDist()
 
 
-def _INV_CDF(u):
+@overload
+def _INV_CDF(u: float) -> float: ...
+@overload
+def _INV_CDF(u: NDArray[np.float64]) -> NDArray[np.float64]: ...
+def _INV_CDF(u: float | NDArray[np.float64]) -> float | NDArray[np.float64]:
     """Φ⁻¹ of a scalar (statistics, no import cost) or an array (scipy, imported on first use:
     importing scipy.special costs ~0.25 s, most of a short simulation's run time)."""
     if isinstance(u, np.ndarray):
         from scipy import special
 
-        return special.ndtri(u)
+        z: NDArray[np.float64] = special.ndtri(u)
+        return z
     return _STANDARD_NORMAL.inv_cdf(u)
 
 
-def _ndtr(z: np.ndarray) -> np.ndarray:
+def _ndtr(z: NDArray[np.float64]) -> NDArray[np.float64]:
     from scipy import special
 
-    return special.ndtr(z)
+    u: NDArray[np.float64] = special.ndtr(z)
+    return u
 
 
 def normal_cdf(z: float) -> float:
+    """Φ(z): the standard normal CDF."""
     return 0.5 * math.erfc(-z / SQRT2)
 
 
@@ -68,58 +77,78 @@ class Shape:
         """Inverse CDF at u; `upper` is 1 - u computed without cancellation."""
         raise NotImplementedError
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The inverse CDF at every element of u (shapes override it with a vectorised formula)."""
         return np.array([self.quantile(float(x), 1.0 - float(x)) for x in u])
 
-    def key(self) -> tuple:
+    def key(self) -> tuple[object, ...]:
+        """What identifies the shape's law (the calibration cache's key)."""
         return (self.name,)
 
 
 @dataclass(frozen=True)
 class Uniform(Shape):
+    """netem's default jitter: uniform on mu ± sigma."""
+
     name: str = "uniform"
 
     def quantile(self, u: float, upper: float) -> float:
+        """Inverse CDF at u (`upper` = 1 - u)."""
         return 2.0 * u - 1.0
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse CDF at every element of u."""
         return 2.0 * u - 1.0
 
 
 @dataclass(frozen=True)
 class Normal(Shape):
+    """The normal shape; sigma is the standard deviation."""
+
     name: str = "normal"
 
     def quantile(self, u: float, upper: float) -> float:
+        """Inverse CDF at u (`upper` = 1 - u)."""
         return float(_INV_CDF(u)) if u < 0.5 else -float(_INV_CDF(upper))
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse CDF at every element of u."""
         return _INV_CDF(u)
 
 
 def _pareto(upper: float) -> float:
-    return (4.0 / 3.0) * (max(upper, 1e-300) ** (-1.0 / 3.0) - 1.5)
+    # float ** float is typed Any (a negative base gives a complex); the base here is positive.
+    q: float = (4.0 / 3.0) * (max(upper, 1e-300) ** (-1.0 / 3.0) - 1.5)
+    return q
 
 
 @dataclass(frozen=True)
 class Pareto(Shape):
+    """netem's pareto table: shape a = 3, mean 0, sd 2/√3 (a heavy upper tail)."""
+
     name: str = "pareto"
 
     def quantile(self, u: float, upper: float) -> float:
+        """Inverse CDF at u (`upper` = 1 - u)."""
         return _pareto(upper)
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse CDF at every element of u."""
         return (4.0 / 3.0) * (np.maximum(1.0 - u, 1e-300) ** (-1.0 / 3.0) - 1.5)
 
 
 @dataclass(frozen=True)
 class ParetoNormal(Shape):
+    """netem's paretonormal: the average of the normal and pareto quantiles at the same u."""
+
     name: str = "paretonormal"
 
     def quantile(self, u: float, upper: float) -> float:
+        """Inverse CDF at u (`upper` = 1 - u)."""
         return 0.25 * Normal().quantile(u, upper) + 0.75 * _pareto(upper)
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse CDF at every element of u."""
         return 0.25 * _INV_CDF(u) + 0.75 * Pareto().quantile_array(u)
 
 
@@ -135,6 +164,7 @@ class Empirical(Shape):
     source: str = ""
 
     def quantile(self, u: float, upper: float) -> float:
+        """Inverse CDF at u: linear between the order statistics."""
         z = self.sorted_z
         pos = u * (len(z) - 1)
         i = int(pos)
@@ -142,9 +172,11 @@ class Empirical(Shape):
             return z[-1]
         return z[i] + (pos - i) * (z[i + 1] - z[i])
 
-    def quantile_array(self, u: np.ndarray) -> np.ndarray:
+    def quantile_array(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Inverse CDF at every element of u."""
         z = np.asarray(self.sorted_z)
-        return np.interp(u * (len(z) - 1), np.arange(len(z)), z)
+        q: NDArray[np.float64] = np.interp(u * (len(z) - 1), np.arange(len(z)), z)
+        return q
 
     def cdf(self, z: float) -> float:
         """CDF of the piecewise-linear quantile function (the exact law we draw from)."""
@@ -159,11 +191,14 @@ class Empirical(Shape):
         frac = (z - zs[i]) / width if width > 0 else 0.0
         return (i + frac) / (n - 1)
 
-    def key(self) -> tuple:
+    def key(self) -> tuple[object, ...]:
+        """The shape's law: its name, source and sample statistics."""
         return (self.name, self.source, len(self.sorted_z), self.mean_ms, self.sd_ms)
 
 
-def empirical_from_samples(samples_ms: Sequence[float], source: str = "") -> Empirical:
+def empirical_from_samples(
+    samples_ms: Sequence[float] | NDArray[np.float64], source: str = ""
+) -> Empirical:
     """Build an empirical shape from measured delays (ms), standardised as netem's
     maketable does. Use `delay {shape.mean_ms}ms {shape.sd_ms}ms` to reproduce the
     samples' own scale, or any other mean/sd to reuse only their shape."""
@@ -201,10 +236,10 @@ def latent_correlation(shape: Shape, rho: float) -> float:
     return _calibrate(shape.key(), shape, rho)
 
 
-_CALIBRATED: dict[tuple, float] = {}
+_CALIBRATED: dict[tuple[tuple[object, ...], float], float] = {}
 
 
-def _calibrate(key: tuple, shape: Shape, rho: float) -> float:
+def _calibrate(key: tuple[object, ...], shape: Shape, rho: float) -> float:
     cache_key = (key, rho)
     if cache_key in _CALIBRATED:
         return _CALIBRATED[cache_key]
@@ -213,7 +248,7 @@ def _calibrate(key: tuple, shape: Shape, rho: float) -> float:
     nodes, weights = np.polynomial.hermite_e.hermegauss(80)
     weights = weights / weights.sum()
 
-    def g(z: np.ndarray) -> np.ndarray:
+    def g(z: NDArray[np.float64]) -> NDArray[np.float64]:
         return shape.quantile_array(np.clip(_ndtr(z), 1e-15, 1 - 1e-15))
 
     g1 = g(nodes)

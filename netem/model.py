@@ -37,18 +37,22 @@ from netem.distributions import (
     normal_cdf,
     normal_sf,
 )
-from netem.profile import Profile
+from netem.profile import Profile, Slot
 from netem.traces import DelaySeries, load_delay_series
 
 _BLOCK = 4096
 
 
 class Release(NamedTuple):
+    """One copy of a packet leaving the link: when (ns), and which bit the caller flips if corrupted."""
+
     at_ns: int
     corrupt_bit: int | None = None  # bit index (< size_bytes * 8) the caller must flip
 
 
 class Verdict(NamedTuple):
+    """What became of one packet: its copies' releases, or why it was dropped."""
+
     releases: tuple[Release, ...]  # empty when dropped
     dropped: str | None = None  # reason when dropped: "loss", "limit"
 
@@ -65,7 +69,8 @@ class LinkStats:
     reordered: int = 0  # copies released before a copy submitted earlier
     corrupted: int = 0  # copies released with a bit to flip
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, int | dict[str, int]]:
+        """The counts as a JSON-ready dict."""
         return {
             "received": self.received,
             "sent": self.sent,
@@ -79,7 +84,7 @@ class LinkStats:
 class _Draws:
     """Random numbers from a Generator, drawn in blocks and handed out as floats."""
 
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
         self._u: list[float] = []
         self._z: list[float] = []
@@ -102,7 +107,7 @@ class _Bernoulli:
     """Events with probability p whose lag-1 autocorrelation is rho: a two-state
     Markov chain with stationary probability p (netem's correlated loss is not)."""
 
-    def __init__(self, pct: float, corr_pct: float):
+    def __init__(self, pct: float, corr_pct: float) -> None:
         self.p = pct / 100.0
         rho = corr_pct / 100.0
         self.p_after_event = self.p + rho * (1.0 - self.p)
@@ -119,7 +124,7 @@ class _Bernoulli:
 class _GilbertElliott:
     """netem's loss_gilb_ell: the packet's fate uses the state before the transition."""
 
-    def __init__(self, p_pct, r_pct, one_minus_h_pct, one_minus_k_pct):
+    def __init__(self, p_pct: float, r_pct: float, one_minus_h_pct: float, one_minus_k_pct: float) -> None:
         self.p, self.r = p_pct / 100.0, r_pct / 100.0
         self.loss_bad, self.loss_good = one_minus_h_pct / 100.0, one_minus_k_pct / 100.0
         self.bad = False
@@ -137,7 +142,9 @@ class _GilbertElliott:
 class _FourState:
     """netem's loss_4state: 1 good, 2 good within a burst, 3 burst loss, 4 isolated loss."""
 
-    def __init__(self, p13_pct, p31_pct, p32_pct, p23_pct, p14_pct):
+    def __init__(
+        self, p13_pct: float, p31_pct: float, p32_pct: float, p23_pct: float, p14_pct: float
+    ) -> None:
         self.p13, self.p31, self.p32 = p13_pct / 100.0, p31_pct / 100.0, p32_pct / 100.0
         self.p23, self.p14 = p23_pct / 100.0, p14_pct / 100.0
         self.state = 1
@@ -173,7 +180,7 @@ class _FourState:
 class _DelaySampler:
     """mu + sigma * shape(u), u from an AR(1) Gaussian copula when correlated."""
 
-    def __init__(self, mu_ms: float, sigma_ms: float, shape: Shape, corr_pct: float):
+    def __init__(self, mu_ms: float, sigma_ms: float, shape: Shape, corr_pct: float) -> None:
         self.mu, self.sigma, self.shape = mu_ms, sigma_ms, shape
         self.phi = latent_correlation(shape, corr_pct / 100.0)
         self.innovation = math.sqrt(max(0.0, 1.0 - self.phi * self.phi))
@@ -209,9 +216,9 @@ def _shape_for(profile: Profile) -> Shape:
 class _TraceReplay:
     """Delay at elapsed time tau: the latest sample at or before tau (held), looping."""
 
-    def __init__(self, series: DelaySeries, scale: float, offset_ms: float):
-        self.t_s = series.t_s.tolist()
-        self.delay_ms = (series.delay_ms * scale + offset_ms).tolist()
+    def __init__(self, series: DelaySeries, scale: float, offset_ms: float) -> None:
+        self.t_s: list[float] = series.t_s.tolist()
+        self.delay_ms: list[float] = (series.delay_ms * scale + offset_ms).tolist()
         self.duration_s = series.duration_s
 
     def delay_ms_at(self, elapsed_s: float) -> float:
@@ -221,7 +228,12 @@ class _TraceReplay:
 
 
 class LinkModel:
-    def __init__(self, profile: Profile, rng: np.random.Generator | None = None):
+    """One direction of a link under a netem profile: `submit` says what becomes of each packet.
+
+    Its generator is `rng`, or one seeded by the profile's `seed`, or seed 0.
+    """
+
+    def __init__(self, profile: Profile, rng: np.random.Generator | None = None) -> None:
         if profile.seed is not None:
             rng = np.random.default_rng(profile.seed)
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -263,8 +275,8 @@ class LinkModel:
             old.loss_correlation_pct,
         ) == (p.loss_gemodel, p.loss_state, p.loss_pct, p.loss_correlation_pct)
         if not keep_loss:
-            self._loss = None
-            self._loss_random = None
+            self._loss: _GilbertElliott | _FourState | None = None
+            self._loss_random: _Bernoulli | None = None
             if p.loss_gemodel is not None:
                 g = p.loss_gemodel
                 self._loss = _GilbertElliott(g.p_pct, g.r_pct, g.one_minus_h_pct, g.one_minus_k_pct)
@@ -282,7 +294,7 @@ class LinkModel:
         self._delay = _DelaySampler(p.delay_ms, p.jitter_ms, _shape_for(p), p.delay_correlation_pct)
         if old_z is not None:
             self._delay.z = old_z.z
-        self._trace = None
+        self._trace: _TraceReplay | None = None
         if p.trace is not None:
             series = load_delay_series(p.trace.path, p.trace.interval_ms)
             self._trace = _TraceReplay(series, p.trace.scale, p.trace.offset_ms)
@@ -301,7 +313,7 @@ class LinkModel:
             if old is None or old.slot != p.slot:
                 # netem starts a new slot schedule "now" when the slot is configured
                 self._slot_next_ns = self._origin_ns if self._origin_ns is not None else 0
-                self._slot_reset_budget()
+                self._slot_reset_budget(p.slot)
         self._slot = p.slot
 
     # ---------------------------------------------------------------- packets
@@ -314,6 +326,7 @@ class LinkModel:
         return len(q)
 
     def submit(self, now_ns: int, size_bytes: int) -> Verdict:
+        """Offer a packet of `size_bytes` at `now_ns`: when its copies leave, or why none does."""
         if self._origin_ns is None:
             self._origin_ns = now_ns
             if self._slot is not None:
@@ -329,7 +342,8 @@ class LinkModel:
             stats.duplicated += 1
         return Verdict(releases)
 
-    def _enqueue(self, now_ns: int, size_bytes: int, may_duplicate: bool):
+    def _enqueue(self, now_ns: int, size_bytes: int, may_duplicate: bool) -> tuple[tuple[Release, ...], str]:
+        """The copies' releases and "", or no release and the reason of the drop."""
         draws = self._draws
         duplicate = may_duplicate and self._duplicate is not None and self._duplicate.draw(draws.uniform())
         if self._loss_random is not None:
@@ -368,7 +382,7 @@ class LinkModel:
             stats.corrupted += 1
         heapq.heappush(self._queue, at_ns)
         releases.insert(0, Release(at_ns, corrupt_bit))
-        return tuple(releases), None
+        return tuple(releases), ""
 
     def _release_time(self, now_ns: int, size_bytes: int) -> int:
         p = self.profile
@@ -381,11 +395,13 @@ class LinkModel:
                 s_ms = service.mean_ms * self._draws.exponential()
             else:
                 times = self._service_times
+                assert times is not None  # set with a service trace
                 s_ms = times[self._service_index % len(times)]
                 self._service_index += 1
             t = max(t, self._service_free_ns) + int(s_ms * 1e6)
             self._service_free_ns = t
         if self._trace is not None:
+            assert self._origin_ns is not None  # set by the first submit
             d_ms = self._trace.delay_ms_at((now_ns - self._origin_ns) / 1e9)
         else:
             d_ms = self._delay.draw_ms(self._draws)
@@ -397,32 +413,30 @@ class LinkModel:
         if self._fifo and t < self._max_release_ns:
             t = self._max_release_ns
         if self._slot is not None:
-            t = self._slotted(t, size_bytes)
+            t = self._slotted(t, size_bytes, self._slot)
         return t
 
     # ---------------------------------------------------------------- slots
 
-    def _slot_reset_budget(self) -> None:
-        s = self.profile.slot
+    def _slot_reset_budget(self, s: Slot) -> None:
         self._slot_packets_left = s.max_packets or 2**31 - 1
         self._slot_bytes_left = s.max_bytes or 2**31 - 1
 
-    def _slot_gap_ns(self) -> int:
-        s = self._slot
+    def _slot_gap_ns(self, s: Slot) -> int:
         if self._slot_sampler is not None:
             return max(0, int(self._slot_sampler.draw_ms(self._draws) * 1e6))
         return int((s.min_delay_ms + (s.max_delay_ms - s.min_delay_ms) * self._draws.uniform()) * 1e6)
 
-    def _slotted(self, due_ns: int, size_bytes: int) -> int:
+    def _slotted(self, due_ns: int, size_bytes: int, slot: Slot) -> int:
         # netem_dequeue: a slot that opened before the packet was due is gone; the
         # next one opens a slot delay after the packet is due.
         if self._slot_next_ns < due_ns:
-            self._slot_next_ns = due_ns + self._slot_gap_ns()
-            self._slot_reset_budget()
+            self._slot_next_ns = due_ns + self._slot_gap_ns(slot)
+            self._slot_reset_budget(slot)
         at = self._slot_next_ns
         self._slot_packets_left -= 1
         self._slot_bytes_left -= size_bytes
         if self._slot_packets_left <= 0 or self._slot_bytes_left <= 0:
-            self._slot_next_ns = at + self._slot_gap_ns()
-            self._slot_reset_budget()
+            self._slot_next_ns = at + self._slot_gap_ns(slot)
+            self._slot_reset_budget(slot)
         return at

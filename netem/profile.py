@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal", "empirical")
 DEFAULT_LIMIT_PACKETS = 1000  # netem's default queue length
@@ -42,7 +44,7 @@ MAX_INT = 2**62
 class ProfileError(ValueError):
     """A profile that does not parse; `token` is the offending word."""
 
-    def __init__(self, token: str, message: str):
+    def __init__(self, token: str, message: str) -> None:
         super().__init__(f"{message} (at {token!r})")
         self.token = token
         self.message = message
@@ -81,6 +83,7 @@ class Rate:
     cell_overhead_bytes: int = 0
 
     def packet_time_ns(self, size_bytes: int) -> int:
+        """How long a packet of `size_bytes` occupies the link (ns), overheads and cells included."""
         length = size_bytes + self.packet_overhead_bytes
         if self.cell_size_bytes:
             cells = -(-length // self.cell_size_bytes)  # a partial cell takes a whole one
@@ -125,6 +128,8 @@ class Service:
 
 @dataclass(frozen=True)
 class Profile:
+    """A parsed netem profile: every option of SEMANTICS.md's grammar, in ms, percent and bytes."""
+
     limit_packets: int = DEFAULT_LIMIT_PACKETS
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
@@ -152,14 +157,11 @@ class Profile:
 
     @property
     def text(self) -> str:
+        """The profile in canonical netem syntax (parses back to an equal profile)."""
         return render_profile(self)
 
     def __str__(self) -> str:
         return render_profile(self)
-
-    @property
-    def has_loss(self) -> bool:
-        return self.loss_pct > 0 or self.loss_gemodel is not None or self.loss_state is not None
 
 
 # ---------------------------------------------------------------- value parsers
@@ -205,6 +207,7 @@ def parse_percent(token: str) -> float:
 
 
 def parse_rate_bit_s(token: str) -> float:
+    """A tc rate in bit/s; a bare number is bit/s, as in tc."""
     parts = _split_number(token)
     if parts is None:
         raise ProfileError(token, "expected a rate such as 2mbit")
@@ -251,7 +254,7 @@ def _is_signed_number(token: str | None) -> bool:
 
 
 class _Words:
-    def __init__(self, words: list[str]):
+    def __init__(self, words: list[str]) -> None:
         self.words = words
         self.i = 0
 
@@ -268,7 +271,7 @@ class _Words:
             raise ProfileError(keyword, f"{keyword} needs a value")
         return self.take()
 
-    def optional(self, test=_is_number) -> str | None:
+    def optional(self, test: Callable[[str | None], bool] = _is_number) -> str | None:
         return self.take() if test(self.peek()) else None
 
 
@@ -291,7 +294,7 @@ def parse_profile(text: str, base_dir: str | None = None) -> Profile:
     """Parse netem syntax. Relative file names (trace, service trace, empirical)
     are resolved against base_dir when given, else against the working directory."""
     w = _Words(text.split())
-    f: dict = {}
+    f: dict[str, Any] = {}  # Profile's keyword arguments
     seen: dict[str, str] = {}
     first_token: dict[str, str] = {}
 
@@ -404,7 +407,7 @@ def parse_profile(text: str, base_dir: str | None = None) -> Profile:
     return Profile(**f)
 
 
-def _parse_loss(w: _Words, word: str, f: dict) -> None:
+def _parse_loss(w: _Words, word: str, f: dict[str, Any]) -> None:
     token = w.value(word)
     kind = token.lower()
     if _is_number(token) or kind == "random":
@@ -463,9 +466,11 @@ def _parse_slot(w: _Words, word: str) -> Slot:
     if _is_number(w.peek()):
         lo = parse_time_ms(w.take(), ns)
         hi_token = w.optional()
-        hi = lo if hi_token is None else parse_time_ms(hi_token, ns)
-        if hi < lo:
-            raise ProfileError(hi_token, "slot MAX_DELAY is below MIN_DELAY")
+        hi = lo
+        if hi_token is not None:
+            hi = parse_time_ms(hi_token, ns)
+            if hi < lo:
+                raise ProfileError(hi_token, "slot MAX_DELAY is below MIN_DELAY")
         slot = Slot(min_delay_ms=lo, max_delay_ms=hi)
     else:
         token = w.value(word)
@@ -522,7 +527,8 @@ def _parse_service(w: _Words, word: str, base_dir: str | None) -> Service:
         return Service(kind=kind, mean_ms=mean)
     if kind == "trace":
         path_token = w.value(kind_token)
-        service = Service(kind="trace", path=_resolve(path_token, base_dir))
+        path = _resolve(path_token, base_dir)
+        service = Service(kind="trace", path=path)
         if (w.peek() or "").lower() == "scale":
             key = w.take()
             value = w.value(key)
@@ -530,7 +536,7 @@ def _parse_service(w: _Words, word: str, base_dir: str | None) -> Service:
             if scale <= 0:
                 raise ProfileError(value, "scale must be positive")
             service = replace(service, scale=scale)
-        _check_file(path_token, service.path)
+        _check_file(path_token, path)
         return service
     raise ProfileError(kind_token, "service takes exp MEAN, const MEAN or trace FILE")
 
@@ -561,6 +567,7 @@ def _pct(x: float) -> str:
 
 
 def render_profile(p: Profile) -> str:
+    """The profile in canonical netem syntax: defaults left out, units chosen to read back exactly."""
     out: list[str] = []
     if p.limit_packets != DEFAULT_LIMIT_PACKETS:
         out += ["limit", str(p.limit_packets)]
@@ -619,15 +626,15 @@ def render_profile(p: Profile) -> str:
             if r.cell_overhead_bytes:
                 out.append(str(r.cell_overhead_bytes))
     if p.slot is not None:
-        s = p.slot
-        if s.distribution is None:
-            out += ["slot", _ms(s.min_delay_ms), _ms(s.max_delay_ms)]
+        slot = p.slot
+        if slot.distribution is None:
+            out += ["slot", _ms(slot.min_delay_ms), _ms(slot.max_delay_ms)]
         else:
-            out += ["slot", "distribution", s.distribution, _ms(s.delay_ms), _ms(s.jitter_ms)]
-        if s.max_packets:
-            out += ["packets", str(s.max_packets)]
-        if s.max_bytes:
-            out += ["bytes", str(s.max_bytes)]
+            out += ["slot", "distribution", slot.distribution, _ms(slot.delay_ms), _ms(slot.jitter_ms)]
+        if slot.max_packets:
+            out += ["packets", str(slot.max_packets)]
+        if slot.max_bytes:
+            out += ["bytes", str(slot.max_bytes)]
     if p.service is not None:
         sv = p.service
         if sv.kind == "trace":

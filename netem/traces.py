@@ -26,6 +26,7 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 class TraceError(ValueError):
@@ -36,8 +37,8 @@ class TraceError(ValueError):
 class DelaySeries:
     """Delays (ms) at send times (s, from 0), sorted by time."""
 
-    t_s: np.ndarray
-    delay_ms: np.ndarray
+    t_s: NDArray[np.float64]
+    delay_ms: NDArray[np.float64]
     duration_s: float  # length of one replay period
     source: str
 
@@ -50,10 +51,12 @@ _PING_STAMP = re.compile(r"^\[([0-9.]+)\]")
 _PING_SEQ = re.compile(r"icmp_seq=(\d+)")
 _SPLIT = re.compile(r"[,;\s]+")
 
-_CACHE: dict[tuple, DelaySeries] = {}
+# By (absolute path, size, mtime, interval): a file changed on disk is read again.
+_CACHE: dict[tuple[str, int, int, float | None], DelaySeries] = {}
 
 
 def load_delay_series(path: str, interval_ms: float | None = None) -> DelaySeries:
+    """The delay series in a file (cached until the file changes); raises TraceError."""
     try:
         st = os.stat(path)
     except OSError as err:
@@ -72,6 +75,7 @@ def load_delay_series(path: str, interval_ms: float | None = None) -> DelaySerie
 
 
 def parse_delay_series(text: str, interval_ms: float | None = None, source: str = "<text>") -> DelaySeries:
+    """The delay series in a text (ping output, CSV, JSON or bare delays in ms); raises TraceError."""
     lines = [line.strip() for line in text.splitlines()]
     lines = [line for line in lines if line and not line.startswith("#")]
     if not lines:
