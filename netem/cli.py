@@ -12,7 +12,10 @@ import contextlib
 import logging
 import signal
 import sys
+from collections.abc import Coroutine
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import MAX_UDP_PAYLOAD_BYTES, Address, ProxyConfig, UdpProxy
@@ -78,6 +81,7 @@ def _positive_float(text: str) -> float:
 
 
 def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the proxy's options (addresses, profiles, seed, limits, control API) to a parser."""
     parser.add_argument(
         "--listen",
         type=_address,
@@ -155,7 +159,7 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add netem's commands to a parent parser's subcommands."""
     fmt = argparse.RawDescriptionHelpFormatter
     proxy = subparsers.add_parser(
@@ -259,6 +263,7 @@ def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
 
 
 def run_proxy_command(args: argparse.Namespace) -> int:
+    """`proxy`: run the proxy until a signal; the exit status (2: a bad profile)."""
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     try:
         config = proxy_config_from_args(args)
@@ -308,7 +313,8 @@ async def serve_proxy(config: ProxyConfig, control: Address | None) -> int:
     return 0
 
 
-def format_summary(stats: dict) -> str:
+def format_summary(stats: dict[str, Any]) -> str:
+    """The proxy's statistics (`UdpProxy.stats()`) as a few human-readable lines."""
     lines = [f"proxy: {stats['uptime_s']:.1f} s, {stats['mappings']} mappings open"]
     for name in ("up", "down"):
         s = stats[name]
@@ -345,7 +351,7 @@ async def _wait_for_signal(duration_s: float | None = None) -> None:
             loop.remove_signal_handler(sig)
 
 
-def _run_loop(coro) -> int:
+def _run_loop(coro: Coroutine[Any, Any, int]) -> int:
     try:
         import uvloop
     except ImportError:  # uvloop is not on every platform; asyncio's loop works, less fast
@@ -358,6 +364,7 @@ def _run_loop(coro) -> int:
 
 
 def run_echo_command(args: argparse.Namespace) -> int:
+    """`echo`: reflect datagrams until a signal or `--duration`; the exit status."""
     try:
         return _run_loop(_serve_echo(args))
     except OSError as exc:
@@ -383,6 +390,7 @@ async def _serve_echo(args: argparse.Namespace) -> int:
 
 
 def run_measure_command(args: argparse.Namespace) -> int:
+    """`measure`: probe an echo peer and print (and optionally write) the delays; the exit status."""
     from netem.measure import MeasureConfig, Prober
 
     try:
@@ -398,7 +406,7 @@ def run_measure_command(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     prober = Prober(config)
 
-    def request_stop(signum, frame):
+    def request_stop(signum: int, frame: FrameType | None) -> None:
         prober.stop_requested = True
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -421,6 +429,7 @@ def run_measure_command(args: argparse.Namespace) -> int:
 
 
 def proxy_main(argv: list[str] | None = None) -> int:
+    """`python -m netem`: the proxy alone, with the same options as `wiremote proxy`."""
     parser = argparse.ArgumentParser(
         prog="python -m netem",
         description=PROXY_DESCRIPTION,

@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import json
 import logging
+from typing import Any
 
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, UdpProxy
@@ -44,13 +45,17 @@ _REASONS = {
 
 
 class HttpError(Exception):
-    def __init__(self, status: int, message: str):
+    """A request the API refuses, with its HTTP status."""
+
+    def __init__(self, status: int, message: str) -> None:
         super().__init__(message)
         self.status = status
 
 
 class ControlServer:
-    def __init__(self, proxy: UdpProxy, address: Address):
+    """The proxy's HTTP/JSON control API (profiles, statistics, reset) on the proxy's loop."""
+
+    def __init__(self, proxy: UdpProxy, address: Address) -> None:
         self.proxy = proxy
         self.address = address
         self.requests = 0
@@ -59,15 +64,20 @@ class ControlServer:
 
     @property
     def bound_address(self) -> Address:
+        """The address the server listens on (its port when 0 was asked)."""
+        if self._server is None:
+            raise RuntimeError("the control server is not started")
         host, port = self._server.sockets[0].getsockname()[:2]
         return Address(host, port)
 
     async def start(self) -> None:
+        """Listen on `address`."""
         self._server = await asyncio.start_server(
             self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
         )
 
     async def stop(self) -> None:
+        """Stop listening and wait for the server to close."""
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
@@ -96,7 +106,7 @@ class ControlServer:
             with contextlib.suppress(ConnectionError, OSError):
                 await writer.wait_closed()
 
-    def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict]:
+    def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict[str, Any]]:
         """Route one request; returns (status, JSON object). Raises HttpError for 4xx."""
         path = path.split("?", 1)[0].rstrip("/") or "/"
         if path == "/profile":
@@ -139,7 +149,8 @@ def _json_field(body: bytes, name: str) -> str:
         raise HttpError(400, "body is not JSON") from None
     if not isinstance(document, dict) or not isinstance(document.get(name), str):
         raise HttpError(400, f'body must be a JSON object with a string "{name}"')
-    return document[name]
+    value: str = document[name]
+    return value
 
 
 async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, bytes]:
@@ -181,7 +192,7 @@ async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, bytes]:
     return method.upper(), target, body
 
 
-def _response(status: int, payload: dict) -> bytes:
+def _response(status: int, payload: dict[str, Any]) -> bytes:
     body = json.dumps(payload, separators=(",", ":")).encode() + b"\n"
     head = (
         f"HTTP/1.1 {status} {_REASONS.get(status, 'Error')}\r\n"

@@ -13,6 +13,7 @@ import logging
 import struct
 import time
 from collections import Counter
+from typing import Any, cast
 
 log = logging.getLogger(__name__)
 
@@ -20,18 +21,23 @@ STAMP = struct.Struct(">Q")
 
 
 class EchoProtocol(asyncio.DatagramProtocol):
-    def __init__(self, stamp: bool = False, max_datagram_bytes: int = 65499):
+    """Sends every datagram back to its sender, optionally with our receive time appended."""
+
+    def __init__(self, stamp: bool = False, max_datagram_bytes: int = 65499) -> None:
         self.stamp = stamp
         self.max_datagram_bytes = max_datagram_bytes
         self.reflected = 0
         self.dropped: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
 
-    def connection_made(self, transport) -> None:
-        self.transport = transport
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        """Keep the datagram transport to reply on."""
+        self.transport = cast(asyncio.DatagramTransport, transport)
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        """Reflect one datagram; a failure is counted, never raised."""
         try:
+            assert self.transport is not None  # connection_made comes first
             if len(data) > self.max_datagram_bytes:
                 self.dropped["oversize"] += 1
                 return
@@ -45,9 +51,11 @@ class EchoProtocol(asyncio.DatagramProtocol):
                 log.warning("echo to %s failed: %s", addr, exc)
 
     def error_received(self, exc: Exception) -> None:
+        """Count an ICMP error (a peer that went away)."""
         self.dropped["icmp_error"] += 1
 
     def summary(self) -> str:
+        """One line: datagrams reflected and dropped by reason."""
         dropped = ", ".join(f"{k} {v}" for k, v in sorted(self.dropped.items())) or "none"
         return f"echo: reflected {self.reflected}, dropped {dropped}"
 
@@ -55,6 +63,7 @@ class EchoProtocol(asyncio.DatagramProtocol):
 async def start_echo(
     host: str, port: int, stamp: bool = False, max_datagram_bytes: int = 65499
 ) -> tuple[asyncio.DatagramTransport, EchoProtocol]:
+    """Start a reflector on host:port on the running loop."""
     loop = asyncio.get_running_loop()
     return await loop.create_datagram_endpoint(
         lambda: EchoProtocol(stamp, max_datagram_bytes), local_addr=(host, port)

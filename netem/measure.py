@@ -27,10 +27,13 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 PROBE = struct.Struct(">4sQQ")
 MAGIC = b"WMP1"
@@ -41,13 +44,15 @@ MAX_RATE_HZ = 100_000
 
 @dataclass(frozen=True)
 class MeasureConfig:
+    """A measurement: the echo peer (host, port), the probe rate (Hz), duration (s), size and wait."""
+
     peer: tuple[str, int]
     rate_hz: float = 100.0
     duration_s: float = 10.0
     size_bytes: int = 64
     wait_s: float = 1.0  # how long to wait for late echoes after the last probe
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not 0 < self.rate_hz <= MAX_RATE_HZ:
             raise ValueError(f"rate must be in (0, {MAX_RATE_HZ}] Hz")
         if not 0 < self.duration_s <= 86400:
@@ -59,32 +64,39 @@ class MeasureConfig:
 
     @property
     def probe_count(self) -> int:
+        """How many probes the measurement sends."""
         return max(1, math.floor(self.rate_hz * self.duration_s))
 
 
 @dataclass
 class MeasureResult:
-    send_ns: np.ndarray  # per probe, our clock; 0 for probes not sent (interrupted)
-    rtt_ns: np.ndarray  # per probe; -1 when no echo came back
+    """Per probe, its send time and round-trip time (ns), with the run's counts."""
+
+    send_ns: NDArray[np.int64]  # per probe, our clock; 0 for probes not sent (interrupted)
+    rtt_ns: NDArray[np.int64]  # per probe; -1 when no echo came back
     sent: int = 0
     ignored: int = 0  # datagrams that were not the echo of an outstanding probe
     interrupted: bool = False
     start_ns: int = 0
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def received(self) -> int:
+        """Probes whose echo came back."""
         return int((self.rtt_ns[: self.sent] >= 0).sum())
 
     @property
     def lost(self) -> int:
+        """Probes sent whose echo never came back."""
         return self.sent - self.received
 
-    def one_way_ms(self) -> np.ndarray:
+    def one_way_ms(self) -> NDArray[np.float64]:
+        """The one-way delay (ms) of each answered probe, as half its round trip."""
         got = self.rtt_ns[: self.sent] >= 0
         return self.rtt_ns[: self.sent][got] / 2e6
 
     def summary(self) -> str:
+        """One line: counts, loss and the one-way delay's median and 99th percentile."""
         one_way = self.one_way_ms()
         loss_pct = 100.0 * self.lost / self.sent if self.sent else 0.0
         text = f"measure: sent {self.sent}, received {self.received}, lost {self.lost} ({loss_pct:.2f}%)"
@@ -107,12 +119,15 @@ class MeasureResult:
 
 
 class Prober:
-    def __init__(self, config: MeasureConfig, clock=time.monotonic_ns):
+    """Sends the probes of a measurement at their rate and matches the echoes (blocking)."""
+
+    def __init__(self, config: MeasureConfig, clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.config = config
         self.clock = clock
         self.stop_requested = False  # set from a signal handler to end early
 
     def run(self) -> MeasureResult:
+        """Probe until done (or `stop_requested`), then wait `wait_s` for late echoes."""
         cfg = self.config
         n = cfg.probe_count
         result = MeasureResult(np.zeros(n, dtype=np.int64), np.full(n, -1, dtype=np.int64))

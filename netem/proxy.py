@@ -29,14 +29,19 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from netem.model import LinkModel
 from netem.profile import Profile, parse_profile
 from netem.scheduler import DEFAULT_SPIN_NS, DEFAULT_SWITCH_INTERVAL_S, ReleaseScheduler
 
 log = logging.getLogger(__name__)
+
+# A socket address as the socket module gives it: (host, port) for IPv4, 4 fields for IPv6.
+Sockaddr = tuple[Any, ...]
 
 # The largest UDP payload over IPv4 (65535 − 8 UDP − 20 IP header bytes).
 MAX_UDP_PAYLOAD_BYTES = 65507
@@ -56,6 +61,8 @@ def clock_ns() -> int:
 
 @dataclass(frozen=True)
 class Address:
+    """A host and UDP port, as given on the command line."""
+
     host: str
     port: int
 
@@ -74,6 +81,8 @@ class Address:
 
 @dataclass(frozen=True)
 class ProxyConfig:
+    """Everything a proxy is started with: addresses, the two directions' profiles, seed and limits."""
+
     listen: Address
     upstream: Address
     up_profile: Profile = field(default_factory=lambda: parse_profile(""))
@@ -89,11 +98,12 @@ class ProxyConfig:
 class RateLimitedLog:
     """Logs the first few events of each kind, then one in every thousand."""
 
-    def __init__(self, logger: logging.Logger, first: int = 5, every: int = 1000):
+    def __init__(self, logger: logging.Logger, first: int = 5, every: int = 1000) -> None:
         self.logger, self.first, self.every = logger, first, every
         self.counts: Counter[str] = Counter()
 
-    def warning(self, kind: str, msg: str, *args) -> None:
+    def warning(self, kind: str, msg: str, *args: object) -> None:
+        """Log an event of `kind` (with %-style `msg` and `args`) if it is among those kept."""
         self.counts[kind] += 1
         n = self.counts[kind]
         if n <= self.first or n % self.every == 0:
@@ -108,6 +118,7 @@ class DirectionStats:
         self.reset()
 
     def reset(self) -> None:
+        """Zero every counter and forget the recent delays."""
         self.received = 0
         self.sent = 0
         self.dropped: Counter[str] = Counter()
@@ -141,12 +152,13 @@ class DirectionStats:
             b += 1
         self.delay_bins[b] += 1
 
-    def snapshot(self) -> dict:
+    def snapshot(self) -> dict[str, Any]:
+        """The counters, the delay histogram and recent delay percentiles (ms), as JSON-ready data."""
         with self.lock:
             n = min(self._samples, RECENT_SAMPLES)
             delays = self._delay_ms[:n].copy()
             lateness = self._lateness_ms[:n].copy()
-            out = {
+            out: dict[str, Any] = {
                 "received": self.received,
                 "sent": self.sent,
                 "dropped": dict(self.dropped),
@@ -167,7 +179,7 @@ class DirectionStats:
         return out
 
 
-def _percentiles(samples: np.ndarray) -> dict:
+def _percentiles(samples: NDArray[np.float64]) -> dict[str, Any]:
     if len(samples) == 0:
         return {"p50": None, "p99": None, "samples": 0}
     p50, p99 = np.percentile(samples, [50, 99])
@@ -179,7 +191,15 @@ class _Copy:
 
     __slots__ = ("data", "sock", "addr", "arrival_ns", "arrival_seq", "mapping")
 
-    def __init__(self, data, sock, addr, arrival_ns, arrival_seq, mapping):
+    def __init__(
+        self,
+        data: bytes,
+        sock: socket.socket,
+        addr: Sockaddr | None,
+        arrival_ns: int,
+        arrival_seq: int,
+        mapping: Mapping | None,
+    ) -> None:
         self.data = data
         self.sock = sock
         self.addr = addr  # None: the socket is connected
@@ -198,35 +218,41 @@ class Link:
         rng: np.random.Generator,
         scheduler: ReleaseScheduler,
         events: RateLimitedLog,
-    ):
+    ) -> None:
         self.name = name
         self.stats = DirectionStats()
         self.scheduler = scheduler
         self.events = events
-        self._corrupt_rng = np.random.default_rng(rng.integers(1 << 63))
         self._arrival_seq = 0
-        self.set_profile(profile, rng)
+        self._profile = profile
+        self.model = LinkModel(profile, rng)
 
     @property
     def profile(self) -> Profile:
+        """The profile in force."""
         return self._profile
 
     def set_profile(self, profile: Profile, rng: np.random.Generator | None = None) -> None:
-        """Replace the profile; applies from the next datagram. Loop thread only."""
+        """Replace the profile; applies from the next datagram. Loop thread only.
+
+        With `rng`, a new model starts from that generator (as at start); without, the model
+        carries its state over (`LinkModel.set_profile`).
+        """
         self._profile = profile
-        if rng is None and hasattr(self, "model") and hasattr(self.model, "set_profile"):
-            self.model.set_profile(profile)
-            return
         if rng is None:
-            rng = self.model.rng
-        self.model = LinkModel(profile, rng)
+            self.model.set_profile(profile)
+        else:
+            self.model = LinkModel(profile, rng)
 
     def count_drop(self, reason: str) -> None:
+        """Count a datagram dropped before the model saw it (oversize, too many clients, ...)."""
         with self.stats.lock:
             self.stats.received += 1
             self.stats.dropped[reason] += 1
 
-    def offer(self, data: bytes, now_ns: int, sock: socket.socket, addr, mapping) -> None:
+    def offer(
+        self, data: bytes, now_ns: int, sock: socket.socket, addr: Sockaddr | None, mapping: Mapping | None
+    ) -> None:
         """A datagram arrived for this direction at `now_ns`. Loop thread only."""
         verdict = self.model.submit(now_ns, len(data))
         stats = self.stats
@@ -243,7 +269,7 @@ class Link:
                 mapping.pending += len(verdict.releases)
         for release in verdict.releases:
             payload = data
-            bit = _corrupt_bit(release, len(data), self._corrupt_rng)
+            bit = release.corrupt_bit  # the model names one only for a non-empty datagram
             if bit is not None:
                 flipped = bytearray(data)
                 flipped[(bit // 8) % len(data)] ^= 1 << (bit % 8)
@@ -280,22 +306,10 @@ class Link:
                 copy.mapping.pending -= 1
 
 
-def _corrupt_bit(release, size_bytes: int, rng: np.random.Generator) -> int | None:
-    """The bit to flip, whether the model names one (`corrupt_bit`) or only says so (`corrupt`)."""
-    if size_bytes == 0:
-        return None
-    bit = getattr(release, "corrupt_bit", None)
-    if bit is not None:
-        return int(bit)
-    if getattr(release, "corrupt", False):
-        return int(rng.integers(size_bytes * 8))
-    return None
-
-
 class Mapping:
     """One client's NAT entry: its own upstream socket."""
 
-    def __init__(self, client_addr, sock: socket.socket, now_ns: int):
+    def __init__(self, client_addr: Sockaddr, sock: socket.socket, now_ns: int) -> None:
         self.client_addr = client_addr
         self.sock = sock
         self.last_active_ns = now_ns
@@ -304,10 +318,10 @@ class Mapping:
 
 
 class _ListenProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: UdpProxy):
+    def __init__(self, proxy: UdpProxy) -> None:
         self.proxy = proxy
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: Sockaddr) -> None:
         try:
             self.proxy.from_client(data, addr)
         except Exception:  # nothing a peer sends may stop the proxy
@@ -319,11 +333,11 @@ class _ListenProtocol(asyncio.DatagramProtocol):
 
 
 class _UpstreamProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: UdpProxy, mapping: Mapping):
+    def __init__(self, proxy: UdpProxy, mapping: Mapping) -> None:
         self.proxy = proxy
         self.mapping = mapping
 
-    def datagram_received(self, data: bytes, addr) -> None:
+    def datagram_received(self, data: bytes, addr: Sockaddr) -> None:
         try:
             self.proxy.from_upstream(data, self.mapping)
         except Exception:
@@ -338,35 +352,40 @@ class _UpstreamProtocol(asyncio.DatagramProtocol):
 class UdpProxy:
     """The proxy. `await start()`, then `await stop()`; runs on the current event loop."""
 
-    def __init__(self, config: ProxyConfig):
+    def __init__(self, config: ProxyConfig) -> None:
         self.config = config
         self.events = RateLimitedLog(log)
         self.scheduler = ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns)
         up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
         self.up = Link("up", config.up_profile, up_rng, self.scheduler, self.events)
         self.down = Link("down", config.down_profile, down_rng, self.scheduler, self.events)
-        self.mappings: dict[object, Mapping] = {}
+        self.mappings: dict[Sockaddr, Mapping] = {}
         self.expired_mappings = 0
         self.started_ns = clock_ns()
         self._listen_sock: socket.socket | None = None
         self._listen_transport: asyncio.DatagramTransport | None = None
-        self._upstream_sockaddr = None
-        self._upstream_family = socket.AF_INET
-        self._expiry_task: asyncio.Task | None = None
+        self._upstream_sockaddr: Sockaddr | None = None
+        self._upstream_family: int = socket.AF_INET
+        self._expiry_task: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
     @property
     def links(self) -> dict[str, Link]:
+        """The two directions by name: up (client → upstream) and down."""
         return {"up": self.up, "down": self.down}
 
     @property
     def listen_address(self) -> Address:
+        """The address clients send to (its port when 0 was asked)."""
+        if self._listen_sock is None:
+            raise RuntimeError("the proxy is not started")
         host, port = self._listen_sock.getsockname()[:2]
         return Address(host, port)
 
     # -- lifecycle -----------------------------------------------------------
 
     async def start(self) -> None:
+        """Resolve the upstream, bind the listen socket and start releasing."""
         self._loop = asyncio.get_running_loop()
         if self.config.switch_interval_s is not None:
             sys.setswitchinterval(self.config.switch_interval_s)
@@ -381,13 +400,13 @@ class UdpProxy:
         sock = _udp_socket(family)
         sock.bind(sockaddr)
         self._listen_sock = sock
-        self._listen_transport, _ = await self._loop.create_datagram_endpoint(
-            lambda: _ListenProtocol(self), sock=sock
-        )
+        transport, _ = await self._loop.create_datagram_endpoint(lambda: _ListenProtocol(self), sock=sock)
+        self._listen_transport = transport
         self.scheduler.start()
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
 
     async def stop(self) -> None:
+        """Stop releasing (copies still due are not sent) and close every socket."""
         if self._expiry_task is not None:
             self._expiry_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -400,7 +419,8 @@ class UdpProxy:
 
     # -- datagrams ------------------------------------------------------------
 
-    def from_client(self, data: bytes, addr) -> None:
+    def from_client(self, data: bytes, addr: Sockaddr) -> None:
+        """A datagram from a client: through its mapping, into the up direction."""
         now_ns = clock_ns()
         if len(data) > self.config.max_datagram_bytes:
             self.up.count_drop("oversize")
@@ -415,22 +435,25 @@ class UdpProxy:
         self.up.offer(data, now_ns, mapping.sock, None, mapping)
 
     def from_upstream(self, data: bytes, mapping: Mapping) -> None:
+        """A reply from the upstream on a mapping's socket: into the down direction, to its client."""
         now_ns = clock_ns()
         if len(data) > self.config.max_datagram_bytes:
             self.down.count_drop("oversize")
             self.events.warning("oversize", "%d bytes from upstream", len(data))
             return
         mapping.last_active_ns = now_ns
+        assert self._listen_sock is not None  # replies come only once started
         self.down.offer(data, now_ns, self._listen_sock, mapping.client_addr, None)
 
     # -- NAT mappings -----------------------------------------------------------
 
-    def _open_mapping(self, addr, now_ns: int) -> Mapping | None:
+    def _open_mapping(self, addr: Sockaddr, now_ns: int) -> Mapping | None:
         if len(self.mappings) >= self.config.max_clients:
             self.up.count_drop("too_many_clients")
             self.events.warning("too_many_clients", "refusing %s", addr)
             return None
         try:
+            assert self._upstream_sockaddr is not None  # resolved by start
             sock = _udp_socket(self._upstream_family)
             sock.connect(self._upstream_sockaddr)  # replies from anyone else are refused
         except OSError as exc:
@@ -446,6 +469,7 @@ class UdpProxy:
         return mapping
 
     async def _attach_upstream(self, mapping: Mapping) -> None:
+        assert self._loop is not None  # set by start
         transport, _ = await self._loop.create_datagram_endpoint(
             lambda: _UpstreamProtocol(self, mapping), sock=mapping.sock
         )
@@ -495,7 +519,8 @@ class UdpProxy:
                 link.stats.reset()
                 link.stats.queue_depth = queued  # copies still due are still queued
 
-    def stats(self) -> dict:
+    def stats(self) -> dict[str, Any]:
+        """Uptime, mappings and both directions' statistics, as JSON-ready data."""
         return {
             "uptime_s": round((clock_ns() - self.started_ns) / 1e9, 3),
             "mappings": len(self.mappings),
@@ -505,7 +530,8 @@ class UdpProxy:
             "down": self.down.stats.snapshot(),
         }
 
-    def profiles(self) -> dict:
+    def profiles(self) -> dict[str, str]:
+        """Both directions' profiles in canonical netem syntax."""
         return {"up": self.up.profile.text, "down": self.down.profile.text}
 
 
@@ -518,6 +544,6 @@ def _udp_socket(family: int) -> socket.socket:
     return sock
 
 
-def _log_task_error(task: asyncio.Task) -> None:
+def _log_task_error(task: asyncio.Task[Any]) -> None:
     if not task.cancelled() and task.exception() is not None:
         log.error("proxy task failed: %r", task.exception())

@@ -60,7 +60,8 @@ def lower_timer_slack() -> bool:
         return False
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1000), 0, 0, 0) == 0
+        status: int = libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1000), 0, 0, 0)
+        return status == 0
     except (OSError, AttributeError):
         return False
 
@@ -83,6 +84,7 @@ class ReleaseScheduler:
     # -- lifecycle -------------------------------------------------------------
 
     def start(self) -> None:
+        """Start the release thread (once; a second call does nothing)."""
         if self._thread is not None:
             return
         self._running = True
@@ -99,12 +101,14 @@ class ReleaseScheduler:
             self._thread = None
 
     def pending(self) -> int:
+        """Entries submitted and not yet released."""
         with self._cond:
             return len(self._heap)
 
     # -- submission (any thread) -----------------------------------------------
 
     def submit(self, due_ns: int, release: ReleaseFn, payload: Any) -> None:
+        """Release `payload` at `due_ns`: at once, inline, when already due and nothing is ahead."""
         with self._cond:
             heap = self._heap
             if (not heap or heap[0][0] > due_ns) and due_ns <= self.clock():
