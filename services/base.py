@@ -34,6 +34,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any, cast
 
 from netem.proxy import Address, RateLimitedLog
 from wiremote.config.schema import Config
@@ -154,7 +155,7 @@ class Service:
         self.counts: Counter[str] = Counter()
         self.events_log = RateLimitedLog(log)
         self.sock: socket.socket | None = None
-        self._transport = None
+        self._transport: asyncio.DatagramTransport | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = asyncio.Event()
@@ -176,11 +177,14 @@ class Service:
         self.arm_timer()
 
     async def _resolve_peer(self, peer: str, host: str, port: int) -> None:
+        assert self.sock is not None  # bound by start, which starts this task
         resolved = await resolve_udp(host, port, self.sock.family)
         self.addresses.setdefault(peer, resolved)  # an address learned meanwhile wins
 
     @property
     def bound(self) -> Address:
+        if self.sock is None:
+            raise RuntimeError(f"{self.name} is not started")
         host, port = self.sock.getsockname()[:2]
         return Address(host, port)
 
@@ -219,6 +223,7 @@ class Service:
     # --- input ----------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr) -> None:
         now_ns = self.clock.now_ns()
+        message: Any  # a stage or status message: every one carries seq and sent_ns
         try:
             with self.lock:  # the codec reads the node's PeerClocks
                 sender, message = self.codec.decode(data, now_ns)
@@ -265,6 +270,7 @@ class Service:
             self.counts["no_route"] += 1
             return
         data = self.codec.encode(message)
+        assert self.sock is not None  # nodes send only once started
         try:
             self.sock.sendto(data, addr)  # a plain syscall: safe from the tick thread too
         except (BlockingIOError, InterruptedError):
@@ -300,6 +306,7 @@ class Service:
             deadline = self.clock.true_deadline_ns(due_ns)
             remaining = deadline - time.monotonic_ns()
             if remaining > SPIN_BELOW_NS:  # the loop timer fired early: wait again
+                assert self._loop is not None  # armed only with a loop
                 self._timer = self._loop.call_later(remaining * 1e-9, self._fire, due_ns)
                 return
             while time.monotonic_ns() < deadline:
@@ -339,7 +346,8 @@ async def resolve_udp(host: str, port: int, family: int = socket.AF_INET) -> tup
         try:
             infos = await loop.getaddrinfo(host, port, family=family, type=socket.SOCK_DGRAM)
             if infos:
-                return infos[0][4][:2]
+                # AF_INET and AF_INET6 addresses begin with (host, port).
+                return cast(tuple[str, int], infos[0][4][:2])
         except OSError:
             pass
         await asyncio.sleep(RESOLVE_RETRY_S)
@@ -424,14 +432,15 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             await service.stop()
         return 0
 
+    loop_factory = None  # asyncio.run's own loop
     try:
         import uvloop
+
+        loop_factory = uvloop.new_event_loop
     except ImportError:  # not on every platform; the stock loop works, less precisely
-        uvloop = None
+        pass
     try:
-        if uvloop is None:
-            return asyncio.run(serve())
-        with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        with asyncio.Runner(loop_factory=loop_factory) as runner:
             return runner.run(serve())
     except OSError as e:
         print(f"wiremote {name}: {e}", file=sys.stderr)

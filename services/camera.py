@@ -52,13 +52,15 @@ class CameraService(Service):
         super().__init__(*args, **kwargs)
         self.truth_listen = truth_listen
         self.wheel_base_mm = wheel_base_mm
-        self._truth = None  # (world t_ns, arrival monotonic ns, pose, left, right)
+        # (world t_ns, arrival monotonic ns, pose, left and right wheel speeds in mm/s)
+        self._truth: tuple[int, int, Pose, float, float] | None = None
         self._retry_local_ns: int | None = None
 
     async def start(self) -> None:
         await super().start()
         self.truth_sock = bind_udp(self.truth_listen)
-        self._truth_transport, _ = await self._loop.create_datagram_endpoint(
+        loop = asyncio.get_running_loop()
+        self._truth_transport, _ = await loop.create_datagram_endpoint(
             lambda: _TruthProtocol(self), sock=self.truth_sock
         )
 

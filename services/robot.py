@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import socket
 import sys
 import threading
 import time
@@ -67,14 +68,13 @@ class RobotService(Service):
         self._halt = threading.Event()
         self._thread = threading.Thread(target=self._tick_loop, name="robot-ticks", daemon=True)
         self._oversleep_ns: deque[int] = deque([MIN_WAKE_EARLY_NS], maxlen=64)
-        self.truth_sock = None
+        self.truth_sock: socket.socket | None = None
 
     async def start(self) -> None:
         await super().start()
-        import socket
-
-        self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.truth_sock.setblocking(False)
+        truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        truth_sock.setblocking(False)
+        self.truth_sock = truth_sock
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.truth_addr is not None and not is_ip(self.truth_addr[0]):  # e.g. a compose service name
             name, self.truth_addr = self.truth_addr, None
@@ -139,7 +139,7 @@ class RobotService(Service):
             pose = world.pose
             row = (now_true, local, *pose, *world.commanded, *world.actual, lateness)
             self.logs.write("ground_truth", TRUTH_COLUMNS, row)
-            if self.truth_addr is not None:
+            if self.truth_addr is not None and self.truth_sock is not None:
                 with contextlib.suppress(OSError):
                     self.truth_sock.sendto(pack_truth(now_true, pose, *world.actual), self.truth_addr)
 

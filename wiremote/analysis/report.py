@@ -15,6 +15,7 @@ import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -401,7 +402,7 @@ def cmd_report(args) -> int:
         except ReportError as e:
             print(f"wiremote report: {e}", file=sys.stderr)
             return 2
-    result = {"runs": {}, "figures": [str(f) for f in figures]}
+    result: dict[str, Any] = {"runs": {}, "figures": [str(f) for f in figures]}
     for run in runs:
         result["runs"][str(run.directory)] = run.summary | {"summary_source": run.summary_source}
     for s in sweeps:

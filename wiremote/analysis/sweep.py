@@ -445,7 +445,7 @@ def _run_dask(pending: list[RunSpec], address: str, finished, progress) -> None:
 # --- per-cell summary -------------------------------------------------------------------------
 
 
-def mean_ci95(values: list[float]) -> tuple[float | None, float | None, float | None]:
+def mean_ci95(values: Iterable[float | None]) -> tuple[float | None, float | None, float | None]:
     """Mean and the 95% confidence interval of the mean (Student's t); (mean, None, None) for one value."""
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
     if len(a) == 0:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import tomli_w
 
@@ -61,7 +62,7 @@ def _cell(value) -> str:
 
 
 def write_events(directory: Path, node: str, events: list) -> None:
-    by_type: dict[type, list] = {}
+    by_type: dict[Any, list[Any]] = {}  # by event type, a NamedTuple class
     for event in events:
         by_type.setdefault(type(event), []).append(event)
     for kind, rows in by_type.items():
