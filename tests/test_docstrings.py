@@ -30,7 +30,7 @@ def _modules(name: str) -> list[ModuleType]:
 
 
 def _documented(obj: object) -> bool:
-    # A class's own docstring only (`__doc__` is looked up on the class alone, never its bases).
+    # A class's own docstring: every class body defines `__doc__` (None without one).
     doc = vars(obj).get("__doc__") if isinstance(obj, type) else getattr(obj, "__doc__", None)
     if not doc or not doc.strip():
         return False
@@ -74,7 +74,11 @@ def undocumented(package: str) -> list[str]:
     return sorted(missing)
 
 
-@pytest.mark.parametrize("package", DOCUMENTED)
+@pytest.mark.parametrize(
+    "package",
+    DOCUMENTED
+    + [pytest.param(p, marks=pytest.mark.skip(reason="held to the rule later")) for p in DOCUMENTED_LATER],
+)
 def test_public_names_have_docstrings(package: str) -> None:
     missing = undocumented(package)
     assert not missing, f"{len(missing)} public names of {package} lack a docstring:\n" + "\n".join(missing)
