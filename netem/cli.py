@@ -13,7 +13,10 @@ import logging
 import math
 import signal
 import sys
+from collections.abc import Coroutine
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
 from netem.profile import ProfileError, parse_profile
@@ -143,6 +146,7 @@ def control_token(address: Address | None, token_file: str | None) -> str | None
 
 
 def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the proxy's options (addresses, profiles, seed, limits, control API) to a parser."""
     parser.add_argument(
         "--listen",
         type=_address,
@@ -228,7 +232,7 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add netem's commands to a parent parser's subcommands."""
     fmt = argparse.RawDescriptionHelpFormatter
     proxy = subparsers.add_parser(
@@ -339,6 +343,7 @@ def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
 
 
 def run_proxy_command(args: argparse.Namespace) -> int:
+    """`proxy`: run the proxy until a signal; the exit status (2: a bad profile)."""
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     try:
         config = proxy_config_from_args(args)
@@ -393,7 +398,8 @@ async def serve_proxy(config: ProxyConfig, control: Address | None, token: str |
     return 0
 
 
-def format_summary(stats: dict) -> str:
+def format_summary(stats: dict[str, Any]) -> str:
+    """The proxy's statistics (`UdpProxy.stats()`) as a few human-readable lines."""
     lines = [f"proxy: {stats['uptime_s']:.1f} s, {stats['mappings']} mappings open"]
     for name in ("up", "down"):
         s = stats[name]
@@ -430,7 +436,7 @@ async def _wait_for_signal(duration_s: float | None = None) -> None:
             loop.remove_signal_handler(sig)
 
 
-def _run_loop(coro) -> int:
+def _run_loop(coro: Coroutine[Any, Any, int]) -> int:
     try:
         import uvloop
     except ImportError:  # uvloop is not on every platform; asyncio's loop works, less fast
@@ -443,6 +449,7 @@ def _run_loop(coro) -> int:
 
 
 def run_echo_command(args: argparse.Namespace) -> int:
+    """`echo`: reflect datagrams until a signal or `--duration`; the exit status."""
     try:
         return _run_loop(_serve_echo(args))
     except OSError as exc:
@@ -468,6 +475,7 @@ async def _serve_echo(args: argparse.Namespace) -> int:
 
 
 def run_measure_command(args: argparse.Namespace) -> int:
+    """`measure`: probe an echo peer and print (and optionally write) the delays; the exit status."""
     from netem.measure import MeasureConfig, Prober
 
     try:
@@ -486,7 +494,7 @@ def run_measure_command(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     prober = Prober(config)
 
-    def request_stop(signum, frame):
+    def request_stop(signum: int, frame: FrameType | None) -> None:
         prober.stop_requested = True
 
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -513,6 +521,7 @@ def run_measure_command(args: argparse.Namespace) -> int:
 
 
 def proxy_main(argv: list[str] | None = None) -> int:
+    """`python -m netem`: the proxy alone, with the same options as `wiremote proxy`."""
     parser = argparse.ArgumentParser(
         prog="python -m netem",
         description=PROXY_DESCRIPTION,

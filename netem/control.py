@@ -31,6 +31,7 @@ import hmac
 import ipaddress
 import json
 import logging
+from typing import Any
 
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, UdpProxy
@@ -94,15 +95,20 @@ class ControlServer:
 
     @property
     def bound_address(self) -> Address:
+        """The address the server listens on (its port when 0 was asked)."""
+        if self._server is None:
+            raise RuntimeError("the control server is not started")
         host, port = self._server.sockets[0].getsockname()[:2]
         return Address(host, port)
 
     async def start(self) -> None:
+        """Listen on `address`."""
         self._server = await asyncio.start_server(
             self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
         )
 
     async def stop(self) -> None:
+        """Stop listening and wait for the server to close."""
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
@@ -220,7 +226,8 @@ def _json_field(body: bytes, name: str) -> str:
         raise HttpError(400, "body is not JSON") from None
     if not isinstance(document, dict) or not isinstance(document.get(name), str):
         raise HttpError(400, f'body must be a JSON object with a string "{name}"')
-    return document[name]
+    value: str = document[name]
+    return value
 
 
 async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
@@ -266,7 +273,7 @@ async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[st
     return method.upper(), target, headers, body
 
 
-def _response(status: int, payload: dict) -> bytes:
+def _response(status: int, payload: dict[str, Any]) -> bytes:
     body = json.dumps(payload, separators=(",", ":")).encode() + b"\n"
     head = (
         f"HTTP/1.1 {status} {_REASONS.get(status, 'Error')}\r\n"

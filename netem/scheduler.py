@@ -79,7 +79,8 @@ def lower_timer_slack() -> bool:
         return False
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1000), 0, 0, 0) == 0
+        status: int = libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1000), 0, 0, 0)
+        return status == 0
     except (OSError, AttributeError):
         return False
 
@@ -148,6 +149,7 @@ class ReleaseScheduler:
             self._thread = None
 
     def pending(self) -> int:
+        """Entries submitted and not yet released."""
         with self._cond:
             return len(self._heap)
 
