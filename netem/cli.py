@@ -13,10 +13,10 @@ import logging
 import math
 import signal
 import sys
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
 from netem.profile import ProfileError, parse_profile
@@ -76,7 +76,7 @@ def _address(text: str) -> Address:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def bounded_int(low: int, high: int):
+def bounded_int(low: int, high: int) -> Callable[[str], int]:
     """An argparse type: a decimal integer in [low, high]."""
 
     def parse(text: str) -> int:
@@ -92,7 +92,7 @@ def bounded_int(low: int, high: int):
     return parse
 
 
-def bounded_float(low: float, high: float, low_open: bool = True):
+def bounded_float(low: float, high: float, low_open: bool = True) -> Callable[[str], float]:
     """An argparse type: a finite number in (low, high] (or [low, high]); never NaN or inf."""
 
     def parse(text: str) -> float:
@@ -115,10 +115,10 @@ _positive_float = bounded_float(0.0, MAX_DURATION_S)
 def one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Make `parser` report bad arguments on one stderr line (exit 2), not usage + error."""
 
-    def error(message: str):
+    def error(message: str) -> NoReturn:
         parser.exit(EXIT_USAGE, f"{parser.prog}: {message} (see --help)\n")
 
-    parser.error = error
+    parser.error = error  # type: ignore[method-assign]  # argparse offers no hook but overriding error
     return parser
 
 

@@ -153,7 +153,7 @@ class ControlServer:
             self.unauthorized += 1
             raise HttpError(401, "missing or wrong Authorization: Bearer token")
 
-    def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict]:
+    def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict[str, Any]]:
         """Route one request; returns (status, JSON object). Raises HttpError for 4xx."""
         path = path.split("?", 1)[0].rstrip("/") or "/"
         if path == "/profile":

@@ -227,7 +227,8 @@ class Link:
         self.events = events
         self._arrival_seq = 0
         self._rng = rng
-        self.set_profile(profile, rng)
+        self._profile = profile
+        self.model = LinkModel(profile, rng)
 
     @property
     def profile(self) -> Profile:
@@ -241,11 +242,12 @@ class Link:
         carries its state over (`LinkModel.set_profile`).
         """
         self._profile = profile
-        if rng is None:
-            # A model without an rng (one substituted in a test) falls back to the link's.
-            rng = getattr(self.model, "rng", None) or self._rng
-        self._rng = rng
-        self.model = LinkModel(profile, rng)
+        if rng is None and hasattr(self.model, "set_profile"):
+            self.model.set_profile(profile)
+        else:
+            # (a model substituted in a test may have no set_profile: start afresh from the link's rng)
+            self._rng = rng if rng is not None else self._rng
+            self.model = LinkModel(profile, self._rng)
 
     def count_drop(self, reason: str) -> None:
         """Count a datagram dropped before the model saw it (oversize, too many clients, ...)."""
@@ -281,7 +283,7 @@ class Link:
         for release in releases:
             copy = _Copy(data, sock, addr, now_ns, seq, mapping)
             try:
-                bit = _corrupt_bit(release, len(data), self._corrupt_rng)
+                bit = release.corrupt_bit  # the model names one only for a non-empty datagram
                 if bit is not None:
                     flipped = bytearray(data)
                     flipped[(bit // 8) % len(data)] ^= 1 << (bit % 8)
@@ -428,6 +430,7 @@ class UdpProxy:
         sock = _udp_socket(family)
         sock.bind(sockaddr)
         self._listen_sock = sock
+        assert self._loop is not None  # set by start(), before any mapping opens
         transport, _ = await self._loop.create_datagram_endpoint(lambda: _ListenProtocol(self), sock=sock)
         self._listen_transport = transport
         self.scheduler.start()
@@ -509,6 +512,7 @@ class UdpProxy:
     async def _attach_upstream(self, mapping: Mapping) -> None:
         if self.mappings.get(mapping.client_addr) is not mapping:
             return  # evicted before its reading side was attached; the socket is closed
+        assert self._loop is not None  # set by start(), before any mapping opens
         transport, _ = await self._loop.create_datagram_endpoint(
             lambda: _UpstreamProtocol(self, mapping), sock=mapping.sock
         )
@@ -543,7 +547,7 @@ class UdpProxy:
             await asyncio.sleep(period_s)
             self.expire_idle(clock_ns())
 
-    def _log_task_error(self, task: asyncio.Task) -> None:
+    def _log_task_error(self, task: asyncio.Task[None]) -> None:
         if not task.cancelled() and task.exception() is not None:
             self.events.warning("task_error", "attaching a mapping failed: %r", task.exception())
 

@@ -157,16 +157,18 @@ class ReleaseScheduler:
 
     def submit(self, due_ns: int, release: ReleaseFn, payload: Any, on_drop: DropFn | None = None) -> None:
         """Release `payload` at `due_ns`; a due time that cannot be met drops it (`on_drop`)."""
+        due: int | None
         try:
             if isinstance(due_ns, float):
-                due_ns = int(due_ns) if math.isfinite(due_ns) else None
+                due = int(due_ns) if math.isfinite(due_ns) else None
             else:
-                due_ns = operator.index(due_ns)
+                due = operator.index(due_ns)
         except TypeError:
-            due_ns = None
-        if due_ns is None:
+            due = None
+        if due is None:
             self._drop(payload, on_drop, "bad_due_time", "not a finite integer of ns")
             return
+        due_ns = due
         with self._cond:
             heap = self._heap
             now_ns = self.clock()

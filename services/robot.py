@@ -128,7 +128,7 @@ class RobotService(Service):
             pose = world.pose
             row = (now_true, local, *pose, *world.commanded, *world.actual, lateness)
             self.logs.write("ground_truth", layout.REALTIME_TRUTH_COLUMNS, row, layout.GROUND_TRUTH)
-            if self.truth_addr is not None:
+            if self.truth_addr is not None and self.truth_sock is not None:
                 with contextlib.suppress(OSError):
                     self.truth_sock.sendto(pack_truth(now_true, pose, *world.actual), self.truth_addr)
 

@@ -7,6 +7,7 @@ the path written.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +38,11 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _deviation(run: RunData) -> dict[str, Any]:
+    """The run's deviation summary (mm); every loaded run has its summary."""
+    return (run.summary or {}).get("deviation_mm", {"rms": None})
+
+
 def path_figure(runs: list[RunData], labels: list[str], path: Path, title: str = "") -> Path:
     """The reference path and each run's true path, overlaid (the seed's result figure)."""
     plt = _plt()
@@ -53,11 +59,7 @@ def path_figure(runs: list[RunData], labels: list[str], path: Path, title: str =
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
-    rms = ", ".join(
-        f"{r.summary['deviation_mm']['rms']:.1f}"
-        for r in runs
-        if r.summary["deviation_mm"]["rms"] is not None
-    )
+    rms = ", ".join(f"{v:.1f}" for v in (_deviation(r)["rms"] for r in runs) if v is not None)
     ax.set_title(
         title or f"True path against the reference (deviation RMS {rms} mm; faint: warm-up)", fontsize=9
     )
@@ -72,7 +74,7 @@ def deviation_figure(runs: list[RunData], labels: list[str], path: Path) -> Path
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for run, label in zip(runs, labels, strict=True):
         d = deviation_of(run)
-        rms = run.summary["deviation_mm"]["rms"]
+        rms = _deviation(run)["rms"]
         suffix = f" (RMS {rms:.2f} mm)" if rms is not None else ""
         ax.plot(run.truth["t_s"], d, lw=0.9, label=label + suffix)
     ax.axvspan(0, runs[0].config["warmup_s"], color="0.85", alpha=0.5, label="warm-up (not measured)")

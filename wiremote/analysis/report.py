@@ -77,7 +77,7 @@ def _result_json(directory: Path) -> dict | None:
 
 def label_of(run: RunData, others: list[RunData]) -> str:
     """A short legend label: the architecture, plus whatever config keys differ between the runs."""
-    parts = [f"{run.summary.get('architecture', '?')} ({run.mode})"]
+    parts = [f"{(run.summary or {}).get('architecture', '?')} ({run.mode})"]
     if len(others) > 1:
         base = run.config.as_dict()
         differing = sorted(
@@ -98,17 +98,24 @@ def label_of(run: RunData, others: list[RunData]) -> str:
 RUN_FIGURES = ("path.png", "deviation.png", "link_delay.png", "wheels.png")
 
 
+def _directory_of(run: RunData) -> Path:
+    if run.directory is None:  # a simulation held in memory only
+        raise ReportError("figures need a run directory (sim --out DIR)")
+    return run.directory
+
+
 def make_figures(runs: list[RunData], out: Path | None = None) -> list[Path]:
     """Each run's figures in its directory; with several runs, the overlays in `out` (or the first dir)."""
     written = []
     for run in runs:
+        directory = _directory_of(run)
         label = [label_of(run, [run])]
-        written.append(fg.path_figure([run], label, run.directory / "path.png"))
-        written.append(fg.deviation_figure([run], label, run.directory / "deviation.png"))
-        written.append(fg.link_delay_figure(run, run.directory / "link_delay.png"))
-        written.append(fg.wheels_figure(run, run.directory / "wheels.png"))
+        written.append(fg.path_figure([run], label, directory / "path.png"))
+        written.append(fg.deviation_figure([run], label, directory / "deviation.png"))
+        written.append(fg.link_delay_figure(run, directory / "link_delay.png"))
+        written.append(fg.wheels_figure(run, directory / "wheels.png"))
     if len(runs) > 1:
-        target = Path(out) if out else runs[0].directory
+        target = Path(out) if out else _directory_of(runs[0])
         labels = [label_of(r, runs) for r in runs]
         written.append(fg.path_figure(runs, labels, target / "overlay_path.png"))
         written.append(fg.deviation_figure(runs, labels, target / "overlay_deviation.png"))

@@ -49,8 +49,9 @@ def summarise(run: RunData) -> dict:
     stream = run.links.get(WIRELESS_LINK)
     if stream is not None:
         is_stage = np.isin(stream.kind, _STAGE) if len(stream.kind) else np.zeros(0, bool)
-        if measured[WIRELESS_LINK] is not None:
-            is_stage &= measured[WIRELESS_LINK]
+        in_window = measured[WIRELESS_LINK]
+        if in_window is not None:
+            is_stage &= in_window
         sent, released = stream.sent_ns[is_stage], stream.released_ns[is_stage]
         if run.sender_estimate is None:
             delivered = released >= 0

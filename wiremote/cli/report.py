@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from wiremote.analysis.report import (
     ReportError,
@@ -82,11 +83,12 @@ def cmd_report(args) -> int:
         except ReportError as e:
             print(f"wiremote report: {e}", file=sys.stderr)
             return 2
-    result = {"runs": {}, "figures": [str(f) for f in figures]}
+    summaries: dict[str, dict[str, Any]] = {}
+    result: dict[str, Any] = {"runs": summaries, "figures": [str(f) for f in figures]}
     for run in runs:
-        result["runs"][str(run.directory)] = run.summary | {"summary_source": run.summary_source}
+        summaries[str(run.directory)] = (run.summary or {}) | {"summary_source": run.summary_source}
     for s in sweeps:
-        result["runs"][str(s.directory)] = {
+        summaries[str(s.directory)] = {
             "mode": "sweep",
             "runs": len(s.rows),
             "cells": sweep_cells(s, metrics),
@@ -96,12 +98,12 @@ def cmd_report(args) -> int:
         return 0
     for run in runs:
         print(f"== {run.directory} ({run.summary_source})")
-        summary = dict(run.summary)
+        summary = dict(run.summary or {})
         summary["wall_s"] = summary.get("wall_s") or 0.0
         print(format_table(summary))
     for s in sweeps:
         print(f"== {s.directory} (sweep, {len(s.rows)} runs)")
-        print(format_cells(result["runs"][str(s.directory)]["cells"]))
+        print(format_cells(summaries[str(s.directory)]["cells"]))
     for f in figures:
         print(f"figure             {f}")
     return 0

@@ -155,7 +155,7 @@ def _events_of(table: Table, kind: type) -> list:
     if not table.rows:
         return []
     hints = typing.get_type_hints(kind)
-    columns = [table.column(f, hints[f]).tolist() for f in kind._fields]
+    columns = [table.column(f, hints[f]).tolist() for f in kind._fields]  # type: ignore[attr-defined]  # a NamedTuple class
     return [kind(*values) for values in zip(*columns, strict=True)]
 
 
@@ -354,7 +354,8 @@ def _incarnation_number(path: Path) -> int:
 
 def _event_reader(directory: Path) -> Callable[[str, type], list]:
     def read(node: str, kind: type) -> list:
-        return _events_of(node_table(directory, node, kind.__name__, kind._fields), kind)
+        fields: tuple[str, ...] = kind._fields  # type: ignore[attr-defined]  # a NamedTuple class
+        return _events_of(node_table(directory, node, kind.__name__, fields), kind)
 
     return read
 
