@@ -16,8 +16,11 @@ class _Collect:
     def __init__(self) -> None:
         self.copies: list = []
 
-    def submit(self, due_ns, release, copy) -> None:
+    def submit(self, due_ns, release, copy, on_drop=None) -> None:
         self.copies.append(copy)
+
+    def count_error(self, reason, detail) -> None:
+        raise AssertionError(f"unexpected release error {reason}: {detail}")
 
 
 def test_a_corrupted_copy_has_exactly_one_bit_flipped_and_is_counted():
