@@ -7,11 +7,13 @@ the same configuration of the same classes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
 from netem import LinkModel, parse_profile
-from wiremote.config.schema import Config
+from wiremote.config.schema import Config, ConfigError
 from wiremote.model.control import ControlGains
 from wiremote.model.kinematics import RobotParams
 from wiremote.model.slip import SlipTable, WorldSlip
@@ -23,7 +25,7 @@ from wiremote.nodes.controller import ControllerNode
 from wiremote.nodes.node import CameraParams, DelayPredictor, LearnerParams, SyncParams
 from wiremote.nodes.pipeline import Placement
 from wiremote.nodes.robot import RobotNode
-from wiremote.nodes.strategies import make_strategy
+from wiremote.nodes.strategies import SendStrategy, make_strategy
 from wiremote.topology import LINKS
 
 # Independent random streams per purpose, all from the run's seed.
@@ -89,6 +91,28 @@ def camera_node(c: Config, start_ns: int, rng: np.random.Generator) -> CameraNod
     return CameraNode(params, rng, SyncParams(c["sync.fast_interval_ms"], 8, c["sync.interval_ms"]), start_ns)
 
 
+def strategy(c: Config) -> SendStrategy:
+    """The send strategy of the wireless stream, from the sender.* keys."""
+    return make_strategy(
+        c["sender.strategy"],
+        c["sender.period_ms"],
+        min_period_ms=c["sender.min_period_ms"],
+        max_period_ms=c["sender.max_period_ms"],
+        watchdog_ms=c["robot.command_timeout_ms"],
+        optimal=dict(
+            step_ratio=c["sender.optimal.step_ratio"],
+            precision=c["sender.optimal.precision"],
+            max_probe_ms=c["sender.optimal.max_probe_ms"],
+            probe_fraction=c["sender.optimal.probe_fraction"],
+        ),
+        acp=dict(
+            step_backlog=c["sender.acp.step_backlog"],
+            objective=c["sender.acp.objective"],
+            min_epoch_ms=c["sender.acp.min_epoch_ms"],
+        ),
+    )
+
+
 def controller_node(c: Config, start_ns: int) -> ControllerNode:
     return ControllerNode(
         **_common(c),
@@ -98,24 +122,7 @@ def controller_node(c: Config, start_ns: int) -> ControllerNode:
             c["controller.delay_gain"],
             c["controller.applied_feedback"],
         ),
-        strategy=make_strategy(
-            c["sender.strategy"],
-            c["sender.period_ms"],
-            min_period_ms=c["sender.min_period_ms"],
-            max_period_ms=c["sender.max_period_ms"],
-            watchdog_ms=c["robot.command_timeout_ms"],
-            optimal=dict(
-                step_ratio=c["sender.optimal.step_ratio"],
-                precision=c["sender.optimal.precision"],
-                max_probe_ms=c["sender.optimal.max_probe_ms"],
-                probe_fraction=c["sender.optimal.probe_fraction"],
-            ),
-            acp=dict(
-                step_backlog=c["sender.acp.step_backlog"],
-                objective=c["sender.acp.objective"],
-                min_epoch_ms=c["sender.acp.min_epoch_ms"],
-            ),
-        ),
+        strategy=strategy(c),
         start_ns=start_ns,
     )
 
@@ -130,4 +137,54 @@ def world(c: Config, rng: np.random.Generator, start_ns: int = 0) -> World:
 
 
 def link_models(c: Config, streams: dict[str, np.random.Generator]) -> dict[str, LinkModel]:
-    return {name: LinkModel(parse_profile(c.link(name)), streams[name]) for name in LINKS}
+    return {name: link_model(c, name, streams[name]) for name in LINKS}
+
+
+def link_model(c: Config, name: str, rng: np.random.Generator) -> LinkModel:
+    """The model of one link direction, from `links.<name>`."""
+    return LinkModel(parse_profile(c.link(name)), rng)
+
+
+# What a build step can raise on a value that passed the per-key checks: a parameter
+# object refusing it, an int() of an overflowing float, a file that cannot be read.
+BUILD_ERRORS = (ValueError, TypeError, OverflowError, ArithmeticError, OSError)
+
+
+def check(c: Config) -> None:
+    """Build, without running, everything a run builds from `c`; raise ConfigError on failure.
+
+    Each step is tied to the key it mostly depends on, and the error names that key
+    with the builder's own message, so a value that no per-key check catches still
+    fails before anything runs, in one line, and never as a traceback.
+    """
+    streams = rngs(c["seed"])
+    kind = c["trajectory.kind"]
+    path_key = {"polyline": "trajectory.waypoints_mm", "csv": "trajectory.file"}.get(
+        kind, "trajectory.size_mm"
+    )
+    start_ns: dict[str, int] = {}
+
+    def clock_start(node: str) -> None:
+        start_ns[node] = clock_spec(c, node).local_ns(0)
+
+    steps: list[tuple[str, Callable[[], object]]] = [
+        ("placement.architecture", lambda: Placement.parse(c["placement.architecture"])),
+        (path_key, lambda: path(c)),
+        ("slip.prior_mean_mm_s", lambda: _table(c, "prior")),
+        ("slip.world_mean_mm_s", lambda: world(c, streams["world"])),
+        ("sender.strategy", lambda: strategy(c)),
+        *((f"clocks.{n}.offset_s", partial(clock_start, n)) for n in ("camera", "controller", "robot")),
+        ("camera.fps", lambda: camera_node(c, start_ns["camera"], streams["camera"])),
+        ("controller.delay_predictor", lambda: controller_node(c, start_ns["controller"])),
+        ("robot.tick_ms", lambda: robot_node(c, start_ns["robot"])),
+        *((f"links.{name}", partial(link_model, c, name, streams[name])) for name in LINKS),
+    ]
+    for key, step in steps:
+        try:
+            step()
+        except BUILD_ERRORS as e:
+            if isinstance(e, OSError):
+                message = f"expected a readable file: {e.strerror or e}"
+            else:
+                message = f"expected a value the run can be built from ({e})"
+            raise ConfigError(key, message) from None

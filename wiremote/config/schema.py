@@ -8,6 +8,7 @@ expected; the CLI prints that one line and exits with status 2.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import tomllib
 from collections.abc import Callable, Iterable
@@ -20,6 +21,8 @@ from wiremote.topology import FORWARD_OF
 
 
 class ConfigError(ValueError):
+    """A configuration value the run cannot use; `key` is the dotted key (or the file) at fault."""
+
     def __init__(self, key: str, message: str):
         super().__init__(f"{key}: {message}")
         self.key = key
@@ -32,17 +35,31 @@ class Key:
     help: str
 
 
+def _bound_text(x: float) -> str:
+    """A bound as written in a config: 86400, 0.1, -1e+06 (integers in full)."""
+    return str(int(x)) if math.isfinite(x) and float(x).is_integer() and abs(x) < 1e19 else f"{x:g}"
+
+
 def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = False, integer: bool = False):
+    """A checker of a finite number in [low, high] (`(low, high]` with low_open), optionally an integer.
+
+    The checker's `range` attribute is that interval as text, for the key's help.
+    """
+    if high == math.inf:
+        bound = f"{'>' if low_open else '>='} {_bound_text(low)}"
+    else:
+        bound = f"in {'(' if low_open else '['}{_bound_text(low)}, {_bound_text(high)}]"
+
     def check(value):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"expected {'an integer' if integer else 'a number'}, got {value!r}")
         if integer and not float(value).is_integer():
             raise ValueError(f"expected an integer, got {value!r}")
         if not math.isfinite(value) or value < low or value > high or (low_open and value == low):
-            bound = f"{'>' if low_open else '>='} {low}" if high == math.inf else f"in [{low}, {high}]"
-            raise ValueError(f"expected a number {bound}, got {value!r}")
+            raise ValueError(f"expected {'an integer' if integer else 'a number'} {bound}, got {value!r}")
         return int(value) if integer else float(value)
 
+    check.range = bound  # type: ignore[attr-defined]
     return check
 
 
@@ -80,12 +97,6 @@ def numbers(length: int | None = None, item: Callable[[Any], Any] | None = None)
     return check
 
 
-def points(value):
-    if not isinstance(value, list) or not all(isinstance(p, list) and len(p) == 2 for p in value):
-        raise ValueError("expected a list of [x_mm, y_mm] pairs")
-    return [[number()(a), number()(b)] for a, b in value]
-
-
 def architecture(value):
     if value in ("controller", "robot"):
         return value
@@ -94,13 +105,45 @@ def architecture(value):
     raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}")
 
 
+# Bounds of a link profile's numbers (netem's parser takes any finite number): beyond
+# them release times leave int64 nanoseconds. With every bound at its extreme, a full
+# queue (MAX_LINK_LIMIT packets of 64 kB at MIN_LINK_RATE_BIT_S) drains in ~2e17 ns.
+MAX_LINK_TIME_MS = 3_600_000.0  # an hour: delay, jitter, slot, service and trace offsets
+MIN_LINK_RATE_BIT_S = 1000.0
+MAX_LINK_LIMIT = 1_000_000  # packets
+MAX_LINK_BYTES = 65_535  # packet and cell sizes and overheads, slot budgets
+MAX_LINK_SCALE = 1000.0  # trace scale
+
+
+def _profile_bounds(item, where: str = "") -> None:
+    """Raise ValueError for a number of a parsed profile outside the bounds above."""
+    for f in dataclasses.fields(item):
+        value = getattr(item, f.name)
+        name = f"{where}{f.name}"
+        if dataclasses.is_dataclass(value):
+            _profile_bounds(value, f"{name}.")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        elif f.name.endswith("_ms") and abs(value) > MAX_LINK_TIME_MS:
+            raise ValueError(f"expected {name} within an hour ({MAX_LINK_TIME_MS:g} ms), got {value:g}")
+        elif f.name == "rate_bit_s" and value < MIN_LINK_RATE_BIT_S:
+            raise ValueError(f"expected a rate of at least {MIN_LINK_RATE_BIT_S:g} bit/s, got {value:g}")
+        elif f.name == "limit_packets" and value > MAX_LINK_LIMIT:
+            raise ValueError(f"expected a limit of at most {MAX_LINK_LIMIT} packets, got {value}")
+        elif f.name.endswith("_bytes") and abs(value) > MAX_LINK_BYTES:
+            raise ValueError(f"expected {name} of at most {MAX_LINK_BYTES} bytes, got {value}")
+        elif f.name == "scale" and abs(value) > MAX_LINK_SCALE:
+            raise ValueError(f"expected {name} of at most {MAX_LINK_SCALE:g}, got {value:g}")
+
+
 def link_profile(value):
     if not isinstance(value, str):
         raise ValueError(f"expected a netem profile string, got {value!r}")
     try:
-        parse_profile(value)
+        profile = parse_profile(value)
     except ProfileError as e:
         raise ValueError(f"expected a netem profile: {e}") from None
+    _profile_bounds(profile)
     return value
 
 
@@ -108,12 +151,32 @@ def optional_link_profile(value):
     return value if value == "" else link_profile(value)
 
 
+# Physical bounds of the numeric keys. Beyond them a value is not an experiment but an
+# overflow (1e308 mm paths sampled every millimetre, 1e300 s intervals converted to ns)
+# or a hang (a slip redrawn every 1e-300 s).
+DAY_S = 86400.0  # longest run: a day of simulated or real time
+MAX_LENGTH_MM = 100_000.0  # 100 m: paths, lookahead and waypoints of a lab robot
+MAX_SPEED_MM_S = 10_000.0  # 10 m/s: wheel speeds and slip errors
+MAX_PERIOD_MS = 60_000.0  # a minute: the longest timer period, timeout or predicted delay
+MAX_INTERVAL_S = 3600.0  # an hour: the longest slip or learner interval
+INT64_MAX = (1 << 63) - 1
+POINT = number(-MAX_LENGTH_MM, MAX_LENGTH_MM)
+
+
+def points(value):
+    if not isinstance(value, list) or not all(isinstance(p, list) and len(p) == 2 for p in value):
+        raise ValueError("expected a list of [x_mm, y_mm] pairs")
+    return [[POINT(a), POINT(b)] for a, b in value]
+
+
 # The source study's evaluation: W = 14 mm, α = 271 mm/s, 10 ms period, 133 ms
 # camera→controller delay, its slip table, and a path that turns both ways.
 SCHEMA: dict[str, Key] = {
-    "seed": Key(1, number(0, integer=True), "seed of every random draw in the run"),
-    "duration_s": Key(30.0, number(0, low_open=True), "length of the run (s)"),
-    "warmup_s": Key(3.0, number(0), "deviation is measured after this time (s)"),
+    "seed": Key(1, number(0, INT64_MAX, integer=True), "seed of every random draw in the run"),
+    "duration_s": Key(
+        30.0, number(0, DAY_S, low_open=True), "length of the run (s), at most a day (86400 s)"
+    ),
+    "warmup_s": Key(3.0, number(0, DAY_S), "deviation is measured after this time (s), < duration_s"),
     "placement.architecture": Key(
         "controller",
         architecture,
@@ -123,36 +186,72 @@ SCHEMA: dict[str, Key] = {
         "figure8", choice("line", "circle", "figure8", "polyline", "csv"), "reference path"
     ),
     "trajectory.size_mm": Key(
-        300.0, number(0, low_open=True), "circle radius, figure-eight half-width, line length"
+        300.0,
+        number(1, MAX_LENGTH_MM),
+        "circle radius, figure-eight half-width, line length (mm)",
     ),
-    "trajectory.waypoints_mm": Key([], points, "waypoints of a polyline"),
+    "trajectory.waypoints_mm": Key(
+        [], points, f"waypoints of a polyline, [x_mm, y_mm] pairs within ±{MAX_LENGTH_MM:g} mm"
+    ),
     "trajectory.file": Key("", text, "CSV of x_mm,y_mm waypoints (kind = csv)"),
     "trajectory.closed": Key(False, boolean, "polyline/csv: close the loop"),
-    "robot.wheel_base_mm": Key(14.0, number(0, low_open=True), "W, distance between the wheels"),
-    "robot.alpha_mm_s": Key(271.0, number(0, low_open=True), "α, the control law's speed"),
-    "robot.tick_ms": Key(10.0, number(1, 1000), "integration and control period"),
-    "robot.max_wheel_speed_mm_s": Key(600.0, number(0, low_open=True), "commanded wheel speed saturation"),
-    "robot.command_timeout_ms": Key(200.0, number(0, low_open=True), "watchdog: stop without fresh input"),
-    "control.theta_threshold_deg": Key(45.0, number(0, 180, low_open=True), "rotate in place beyond this"),
-    "control.lookahead_mm": Key(40.0, number(0, low_open=True), "target distance ahead on the path"),
-    "camera.fps": Key(30.0, number(0, 1000, low_open=True), "camera frame rate"),
-    "camera.position_noise_mm": Key(0.5, number(0), "sd of each measured coordinate"),
-    "camera.heading_noise_deg": Key(0.3, number(0), "sd of the measured heading"),
-    "slip.interval_s": Key(1.0, number(0, low_open=True), "the world redraws each wheel's slip this often"),
-    "slip.edges_mm_s": Key([400.0], numbers(), "bin edges of |commanded speed|"),
-    "slip.world_mean_mm_s": Key(
-        [-45.7, -146.0], numbers(), "true slip per bin (the table's 'target' column)"
+    "robot.wheel_base_mm": Key(
+        14.0, number(0, 1000, low_open=True), "W, distance between the wheels (mm)"
     ),
-    "slip.world_sd_mm_s": Key([5.71, 33.6], numbers(item=number(0)), "sd of the true slip per bin"),
-    "slip.prior_mean_mm_s": Key([-40.2, -123.0], numbers(), "the model's prior ('prediction' column)"),
-    "slip.prior_sd_mm_s": Key([2.72, 19.3], numbers(item=number(0)), "sd of the prior per bin"),
-    "learner.interval_s": Key(1.0, number(0, low_open=True), "observations per slip estimate (s)"),
+    "robot.alpha_mm_s": Key(
+        271.0, number(0, MAX_SPEED_MM_S, low_open=True), "α, the control law's speed (mm/s)"
+    ),
+    "robot.tick_ms": Key(10.0, number(1, 1000), "integration and control period (ms)"),
+    "robot.max_wheel_speed_mm_s": Key(
+        600.0, number(0, MAX_SPEED_MM_S, low_open=True), "commanded wheel speed saturation (mm/s)"
+    ),
+    "robot.command_timeout_ms": Key(
+        200.0, number(0, MAX_PERIOD_MS, low_open=True), "watchdog: stop without fresh input (ms)"
+    ),
+    "control.theta_threshold_deg": Key(
+        45.0, number(0, 180, low_open=True), "rotate in place beyond this heading error (deg)"
+    ),
+    "control.lookahead_mm": Key(
+        40.0, number(0, MAX_LENGTH_MM, low_open=True), "target distance ahead on the path (mm)"
+    ),
+    "camera.fps": Key(30.0, number(0.1, 1000), "camera frame rate (frames/s)"),
+    "camera.position_noise_mm": Key(0.5, number(0, 1000), "sd of each measured coordinate (mm)"),
+    "camera.heading_noise_deg": Key(0.3, number(0, 180), "sd of the measured heading (deg)"),
+    "slip.interval_s": Key(
+        1.0, number(0.001, MAX_INTERVAL_S), "the world redraws each wheel's slip this often (s)"
+    ),
+    "slip.edges_mm_s": Key(
+        [400.0],
+        numbers(item=number(0, MAX_SPEED_MM_S, low_open=True)),
+        "bin edges of |commanded speed| (mm/s), increasing",
+    ),
+    "slip.world_mean_mm_s": Key(
+        [-45.7, -146.0],
+        numbers(item=number(-MAX_SPEED_MM_S, MAX_SPEED_MM_S)),
+        "true slip per bin (mm/s; the table's 'target' column)",
+    ),
+    "slip.world_sd_mm_s": Key(
+        [5.71, 33.6], numbers(item=number(0, MAX_SPEED_MM_S)), "sd of the true slip per bin (mm/s)"
+    ),
+    "slip.prior_mean_mm_s": Key(
+        [-40.2, -123.0],
+        numbers(item=number(-MAX_SPEED_MM_S, MAX_SPEED_MM_S)),
+        "the model's prior per bin (mm/s; 'prediction' column)",
+    ),
+    "slip.prior_sd_mm_s": Key(
+        [2.72, 19.3], numbers(item=number(0, MAX_SPEED_MM_S)), "sd of the prior per bin (mm/s)"
+    ),
+    "learner.interval_s": Key(
+        1.0, number(0.001, MAX_INTERVAL_S), "observations per slip estimate (s)"
+    ),
     "learner.forgetting": Key(0.2, number(0, 1), "smallest weight of a new slip estimate"),
-    "learner.prior_weight": Key(2.0, number(0), "the prior counts as this many estimates"),
+    "learner.prior_weight": Key(2.0, number(0, 1e6), "the prior counts as this many estimates"),
     "controller.delay_predictor": Key(
         "ewma", choice("ewma", "fixed"), "how the controller predicts link delay"
     ),
-    "controller.predicted_delay_ms": Key(10.0, number(0), "initial (ewma) or constant (fixed) prediction"),
+    "controller.predicted_delay_ms": Key(
+        10.0, number(0, MAX_PERIOD_MS), "initial (ewma) or constant (fixed) prediction of the delay (ms)"
+    ),
     "controller.delay_gain": Key(0.1, number(0, 1, low_open=True), "EWMA weight of a new delay sample"),
     "controller.applied_feedback": Key(
         True, boolean, "learn from the robot when each command acted (false: the study's literal arch. 1)"
@@ -160,35 +259,48 @@ SCHEMA: dict[str, Key] = {
     "sender.strategy": Key(
         "fixed", choice("fixed", "optimal", "acp"), "send strategy of the wireless stream (stage messages)"
     ),
-    "sender.period_ms": Key(10.0, number(0.1, 10000), "period of fixed; starting period of optimal and acp"),
-    "sender.min_period_ms": Key(1.0, number(0.1, 1000), "optimal/acp: shortest period"),
+    "sender.period_ms": Key(
+        10.0, number(0.1, 10000), "period of fixed; starting period of optimal and acp (ms)"
+    ),
+    "sender.min_period_ms": Key(
+        1.0, number(0.1, 1000), "optimal/acp: shortest period (ms), at most sender.max_period_ms"
+    ),
     "sender.max_period_ms": Key(
-        50.0, number(0.1, 1000), "optimal/acp: longest period (at most half robot.command_timeout_ms)"
+        50.0, number(0.1, 1000), "optimal/acp: longest period (ms), at most half robot.command_timeout_ms"
     ),
     "sender.optimal.step_ratio": Key(1.1, number(1, 4, low_open=True), "ratio of neighbouring candidates"),
     "sender.optimal.precision": Key(
         0.03, number(0, 1, low_open=True), "probe until the delay CI half-width is this share of period+delay"
     ),
-    "sender.optimal.max_probe_ms": Key(1500.0, number(1), "longest probe of one candidate period"),
+    "sender.optimal.max_probe_ms": Key(
+        1500.0, number(1, MAX_PERIOD_MS), "longest probe of one candidate period (ms)"
+    ),
     "sender.optimal.probe_fraction": Key(
         0.2, number(0, 1, low_open=True), "share of time spent probing in steady state"
     ),
     "sender.acp.step_backlog": Key(
-        0.1, number(0, low_open=True), "ACP's additive step κ (messages in flight per epoch)"
+        0.1, number(0, 100, low_open=True), "ACP's additive step κ (messages in flight per epoch)"
     ),
     "sender.acp.objective": Key("age", choice("age", "peak"), "ACP minimises average age or period+delay"),
-    "sender.acp.min_epoch_ms": Key(100.0, number(1), "shortest ACP control epoch"),
+    "sender.acp.min_epoch_ms": Key(100.0, number(1, MAX_PERIOD_MS), "shortest ACP control epoch (ms)"),
     "links.camera_controller": Key("delay 133ms", link_profile, "camera → controller (wired LAN)"),
     "links.controller_camera": Key("", optional_link_profile, "reverse; empty: as camera_controller"),
     "links.controller_robot": Key("delay 3ms 1ms order fifo", link_profile, "controller → robot (wireless)"),
     "links.robot_controller": Key("", optional_link_profile, "reverse; empty: as controller_robot"),
-    "sync.fast_interval_ms": Key(50.0, number(1), "clock-sync exchanges while starting"),
-    "sync.interval_ms": Key(500.0, number(1), "clock-sync exchanges after that"),
+    "sync.fast_interval_ms": Key(
+        50.0, number(1, MAX_PERIOD_MS), "period of clock-sync exchanges while starting (ms)"
+    ),
+    "sync.interval_ms": Key(
+        500.0, number(1, MAX_PERIOD_MS), "period of clock-sync exchanges after that (ms)"
+    ),
 }
 for _node in ("camera", "controller", "robot"):
-    SCHEMA[f"clocks.{_node}.offset_s"] = Key(0.0, number(-1e6, 1e6), f"{_node} clock offset from true time")
-    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(0.0, number(-1000, 1000), f"{_node} clock drift")
-
+    SCHEMA[f"clocks.{_node}.offset_s"] = Key(
+        0.0, number(-1e6, 1e6), f"{_node} clock offset from true time (s)"
+    )
+    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(
+        0.0, number(-1000, 1000), f"{_node} clock drift (ppm)"
+    )
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
@@ -294,7 +406,13 @@ def resolve(
         if not resolved[f"links.{reverse}"]:
             resolved[f"links.{reverse}"] = resolved[f"links.{forward}"]
     _check_consistency(resolved)
-    return Config(resolved)
+    config = Config(resolved)
+    # Last, build (without running) everything a run builds, so that whatever the
+    # per-key and cross-key checks above miss still fails here, naming its key.
+    from wiremote.config.build import check
+
+    check(config)
+    return config
 
 
 def _check_consistency(v: dict[str, Any]) -> None:
@@ -317,6 +435,20 @@ def _check_consistency(v: dict[str, Any]) -> None:
         raise ConfigError("trajectory.file", "expected a CSV file of waypoints for kind = csv")
     if v["warmup_s"] >= v["duration_s"]:
         raise ConfigError("warmup_s", f"expected less than duration_s ({v['duration_s']})")
+    if v["sender.strategy"] != "fixed":
+        low, high = v["sender.min_period_ms"], v["sender.max_period_ms"]
+        if low > high:
+            raise ConfigError(
+                "sender.min_period_ms",
+                f"expected at most sender.max_period_ms ({high:g}) for strategy {v['sender.strategy']}",
+            )
+        watchdog_ms = v["robot.command_timeout_ms"]
+        if high > watchdog_ms / 2:
+            raise ConfigError(
+                "sender.max_period_ms",
+                f"expected at most half robot.command_timeout_ms ({watchdog_ms / 2:g}) for strategy "
+                f"{v['sender.strategy']}, got {high:g}",
+            )
 
 
 def default_toml() -> str:
@@ -329,7 +461,9 @@ def default_toml() -> str:
         if section != table:
             lines.append(f"\n[{section}]" if section else "")
             table = section
-        lines.append(f"{leaf} = {_toml_value(spec.default)}  # {spec.help}")
+        bound = getattr(spec.check, "range", None)
+        note = f"{spec.help}; {bound}" if bound else spec.help
+        lines.append(f"{leaf} = {_toml_value(spec.default)}  # {note}")
     return "\n".join(lines).lstrip() + "\n"
 
 
