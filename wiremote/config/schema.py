@@ -105,9 +105,10 @@ def architecture(value):
     raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}")
 
 
-# Bounds of a link profile's numbers (netem's parser takes any finite number): beyond
-# them release times leave int64 nanoseconds. With every bound at its extreme, a full
-# queue (MAX_LINK_LIMIT packets of 64 kB at MIN_LINK_RATE_BIT_S) drains in ~2e17 ns.
+# Bounds of a link profile's numbers beyond netem's own (times within an hour, rates of
+# 1 bit/s and up, integers below 2**62): with those alone a full queue can still take
+# longer than int64 nanoseconds to drain. Here a full queue (MAX_LINK_LIMIT packets of
+# 64 kB at MIN_LINK_RATE_BIT_S) drains in ~5e17 ns; times are checked once more, cheaply.
 MAX_LINK_TIME_MS = 3_600_000.0  # an hour: delay, jitter, slot, service and trace offsets
 MIN_LINK_RATE_BIT_S = 1000.0
 MAX_LINK_LIMIT = 1_000_000  # packets
