@@ -167,17 +167,3 @@ class SyncReply:
     request_sent_ns: int  # t1, echoed
     request_received_ns: int  # t2, replier's clock
 
-
-# Nominal sizes on the wire (bytes, msgpack + header + MAC), for links with a `rate`.
-WIRE_BYTES = {
-    Observation: 72,
-    RelayedObservation: 80,
-    PoseEstimate: 80,
-    ModelledPose: 112,
-    PredictedPose: 104,
-    TargetedPose: 122,
-    WheelCommand: 60,
-    RobotStatus: 140,
-    SyncRequest: 48,
-    SyncReply: 72,
-}

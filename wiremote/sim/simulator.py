@@ -17,8 +17,8 @@ import numpy as np
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes.clock import ClockSpec
-from wiremote.nodes.messages import WIRE_BYTES
 from wiremote.topology import LINK_OF
+from wiremote.wire.sizes import datagram_bytes
 
 _TIMER, _DELIVER = 0, 1
 
@@ -108,7 +108,9 @@ def simulate(
         for peer, message in node.take_outgoing():
             submit, record = routes[(name, peer)]
             kind = type(message)
-            verdict = submit(now_ns, WIRE_BYTES[kind])
+            # The datagram the services would send, MAC included: the UDP payload,
+            # which is what the proxy's `rate` counts too (wiremote.wire.sizes).
+            verdict = submit(now_ns, datagram_bytes(name, message))
             record.kind.append(kind)
             record.sent_ns.append(now_ns)
             if not verdict.releases:
