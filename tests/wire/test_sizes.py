@@ -128,18 +128,28 @@ class _Recording:
 
     def __init__(self, model, sizes: list[int]):
         self._model, self._sizes = model, sizes
+        self.profile = model.profile
 
     def submit(self, now_ns: int, size_bytes: int):
         self._sizes.append(size_bytes)
         return self._model.submit(now_ns, size_bytes)
 
 
+# A rate on every link direction: the simulator sizes the datagrams of such links only.
+RATES = [
+    "links.camera_controller=delay 133ms rate 10mbit",
+    "links.controller_camera=rate 10mbit",
+    "links.controller_robot=delay 3ms 1ms order fifo rate 200kbit",
+    "links.robot_controller=rate 1mbit",
+]
+
+
 @pytest.mark.parametrize(
     "overrides",
     [
-        ["placement.architecture=controller", "links.controller_robot=rate 200kbit"],
-        ["placement.architecture=robot", "sender.strategy=optimal", "sender.min_period_ms=2"],
-        ["placement.architecture=2", "clocks.controller.offset_s=-20", "clocks.robot.offset_s=1000"],
+        ["placement.architecture=controller", *RATES],
+        ["placement.architecture=robot", "sender.strategy=optimal", "sender.min_period_ms=2", *RATES],
+        ["placement.architecture=2", "clocks.controller.offset_s=-20", "clocks.robot.offset_s=1000", *RATES],
     ],
 )
 def test_the_simulator_offers_each_link_the_codec_length(monkeypatch, overrides):

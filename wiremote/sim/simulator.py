@@ -14,6 +14,7 @@ from functools import partial
 
 import numpy as np
 
+from netem import Profile
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes.clock import ClockSpec
@@ -41,6 +42,18 @@ class SimResult:
     events: dict[str, list]  # node → its events, in order
     links: dict[str, LinkRecord]
     clocks: dict[str, ClockSpec]
+
+
+# What a link that ignores sizes is offered instead of the datagram's size (positive,
+# as a size must be for the model's corruption draw).
+UNSIZED_BYTES = 1
+
+
+def _uses_sizes(profile: Profile) -> bool:
+    """Whether a link's model depends on datagram sizes: a `rate` serialises them and a
+    slot may budget bytes; nothing else does (tests/sim/test_unsized_links.py), so
+    the simulator sizes only the datagrams of such links."""
+    return profile.rate is not None or (profile.slot is not None and bool(profile.slot.max_bytes))
 
 
 def _ideal(spec: ClockSpec) -> bool:
@@ -87,8 +100,11 @@ def simulate(
     to_true = {
         n: _identity if _ideal(spec) else partial(_deadline_true_ns, spec) for n, spec in clocks.items()
     }
-    # Per (sender, receiver): the link's model and record.
-    routes = {pair: (models[link].submit, records[link]) for pair, link in LINK_OF.items()}
+    # Per (sender, receiver): the link's model, its record, and whether it needs sizes.
+    routes = {
+        pair: (models[link].submit, records[link], _uses_sizes(models[link].profile))
+        for pair, link in LINK_OF.items()
+    }
 
     def schedule_timer(name: str) -> None:
         nonlocal order
@@ -106,11 +122,11 @@ def simulate(
         nonlocal order
         node = nodes[name]
         for peer, message in node.take_outgoing():
-            submit, record = routes[(name, peer)]
+            submit, record, sized = routes[(name, peer)]
             kind = type(message)
             # The datagram the services would send, MAC included: the UDP payload,
             # which is what the proxy's `rate` counts too (wiremote.wire.sizes).
-            verdict = submit(now_ns, datagram_bytes(name, message))
+            verdict = submit(now_ns, datagram_bytes(name, message) if sized else UNSIZED_BYTES)
             record.kind.append(kind)
             record.sent_ns.append(now_ns)
             if not verdict.releases:
