@@ -75,7 +75,9 @@ def _str_bytes(text: str) -> int:
 def _layout(cls: type) -> tuple[int, tuple[tuple[str, int], ...]]:
     """(the bytes that do not depend on the values, the fields whose size does)."""
     stream = STREAM_OF[cls]
-    payload = [(f.name, _KIND[f.type]) for f in dataclasses.fields(cls) if f.name not in ("seq", "sent_ns")]
+    payload = [
+        (f.name, _KIND[str(f.type)]) for f in dataclasses.fields(cls) if f.name not in ("seq", "sent_ns")
+    ]
     fixed = (
         array_header_bytes(7)  # the envelope
         + int_bytes(1)  # PROTOCOL_VERSION
