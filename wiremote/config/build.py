@@ -20,8 +20,8 @@ from wiremote.model.world import World
 from wiremote.nodes.camera import CameraNode
 from wiremote.nodes.clock import ClockSpec
 from wiremote.nodes.controller import ControllerNode
+from wiremote.nodes.cuts import Placement
 from wiremote.nodes.node import CameraParams, DelayPredictor, LearnerParams, SyncParams
-from wiremote.nodes.pipeline import Placement
 from wiremote.nodes.robot import RobotNode
 from wiremote.nodes.strategies import make_strategy
 from wiremote.topology import LINKS

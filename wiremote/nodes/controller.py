@@ -1,31 +1,28 @@
-"""The controller node: runs steps 1..k of the pipeline and sends the stage stream to the robot."""
+"""The controller node: runs steps 1..k of the pipeline and sends the stage stream to the robot.
+
+Which steps it runs and what it sends is its placement's row of the cut table
+(wiremote.nodes.cuts); nothing here branches on the cut index itself.
+"""
 
 from __future__ import annotations
 
 from collections import deque
+from itertools import chain
 
 from wiremote.model.control import ControlGains, ControlLaw
 from wiremote.model.kinematics import Pose, RobotParams
 from wiremote.model.slip import BinnedErrorModel, SlipTable
 from wiremote.model.trajectory import ReferencePath, TargetSelector
 from wiremote.nodes import events as ev
-from wiremote.nodes.messages import (
-    ModelledPose,
-    Observation,
-    PoseEstimate,
-    PredictedPose,
-    RelayedObservation,
-    RobotStatus,
-    TargetedPose,
-    WheelCommand,
-)
+from wiremote.nodes.cuts import Placement
+from wiremote.nodes.messages import Observation, RobotStatus
 from wiremote.nodes.node import (
     DelayPredictor,
     LearnerParams,
     Node,
     SyncParams,
 )
-from wiremote.nodes.pipeline import CommandHistory, Placement, PoseEstimator, Predictor, SlipLearner
+from wiremote.nodes.pipeline import CommandHistory, PoseEstimator, Predictor, SlipLearner
 from wiremote.nodes.strategies import SendStrategy
 
 
@@ -48,11 +45,12 @@ class ControllerNode(Node):
         sync: SyncParams,
         start_ns: int,
     ):
-        super().__init__(sync, ("camera", "robot"), start_ns)
+        self.row = row = placement.row
+        super().__init__(sync, row.controller_syncs_with, start_ns)
         self.placement = placement
         self.robot = robot
         self.cut = placement.cut
-        self.stage_type = placement.stage_message
+        self.stage_type = row.stage_message
         self.strategy = strategy
         self.delay_predictor = delay_predictor
         self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)
@@ -65,7 +63,9 @@ class ControllerNode(Node):
         self.pose_predictor = Predictor(robot)
         self.history_known_until_ns = -1
         self._last_applied_robot_ns = -1
-        self._pending: deque[tuple[int, int, float, float]] = deque()  # cut 5: (seq, sent_ns, left, right)
+        # Commands sent and not yet reported applied (when the controller runs step 5):
+        # (seq, sent_ns, left, right).
+        self._pending: deque[tuple[int, int, float, float]] = deque()
         self._sent_ns: dict[int, int] = {}
         self._latest: tuple[int, int, Pose] | None = None  # (obs_seq, capture in our clock, pose)
         self._newest_obs_seq = -1
@@ -105,7 +105,7 @@ class ControllerNode(Node):
         self._newest_obs_seq = obs.seq
         capture_ns = clock.to_local(obs.capture_ns)
         pose = Pose(obs.x_mm, obs.y_mm, obs.theta_rad)
-        if self.cut >= 1:
+        if self.row.controller_runs("estimate"):
             estimate = self.estimator.estimate(capture_ns, pose)
             if estimate is None:
                 self._reject(now_ns, "implausible", f"observation {obs.seq}")
@@ -113,7 +113,7 @@ class ControllerNode(Node):
             pose = estimate
         self._latest = (obs.seq, capture_ns, pose)
         self._events.append(ev.ObservationUsed(now_ns, obs.seq, now_ns - capture_ns))
-        if self.cut >= 2:
+        if self.row.controller_runs("error_model"):
             self._learn_queue.append((capture_ns, pose))
             self._learn(now_ns)
         if self._stream_due_ns is None:
@@ -123,7 +123,9 @@ class ControllerNode(Node):
         clock = self.peer_clocks["robot"]
         if not clock.synced:
             return
-        feedback = self.delay_predictor.feedback or self.cut < 5
+        # Without feedback the controller keeps its own log of the commands it sent,
+        # which it has only when it runs step 5; otherwise it learns them from the robot.
+        feedback = self.delay_predictor.feedback or not self.row.controller_commands
         for applied in status.applied:
             if applied.applied_ns <= self._last_applied_robot_ns:
                 continue
@@ -150,7 +152,7 @@ class ControllerNode(Node):
             sent = self._sent_ns.get(echo_seq)
             if sent is not None:
                 self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
-        if self.cut >= 2:
+        if self.row.controller_runs("error_model"):
             self._learn(now_ns)
 
     def peer_restarted(self, peer: str, now_ns: int) -> None:
@@ -169,42 +171,38 @@ class ControllerNode(Node):
 
     # --- output ---------------------------------------------------------------
     def _send_stage(self, now_ns: int) -> None:
+        """Run steps 3..k that fall to the controller on the latest pose, send what step k produced."""
         assert self._latest is not None
         obs_seq, capture_ns, pose = self._latest
         seq = self._next_seq("stage")
-        cut = self.cut
-        if cut == 0:
-            message = RelayedObservation(seq, now_ns, obs_seq, capture_ns, *pose)
-        elif cut == 1:
-            message = PoseEstimate(seq, now_ns, obs_seq, capture_ns, *pose)
-        elif cut == 2:
-            message = ModelledPose(seq, now_ns, obs_seq, capture_ns, *pose, *self.model.snapshot())
-        else:
+        row = self.row
+        parts: dict[str, tuple] = {"observation": (obs_seq, capture_ns, *pose)}
+        if row.carries("slip"):
+            parts["slip"] = self.model.snapshot()
+        if row.controller_runs("predict"):
             act_ns = now_ns + self.predicted_delay_ns
             assumed = [(sent + self.predicted_delay_ns, (l, r)) for _, sent, l, r in self._pending]
             # Reported history is final up to the last status; pending commands are assumptions.
             settled = self.history_known_until_ns if self.delay_predictor.feedback else -1
-            predicted = self.pose_predictor.predict(
+            pose = self.pose_predictor.predict(
                 capture_ns, pose, act_ns, self.history, self.model, settled, assumed
             )
-            if cut == 3:
-                message = PredictedPose(seq, now_ns, act_ns, *predicted, *self.model.snapshot())
-            else:
-                target = self.selector.target_for(predicted)
-                if cut == 4:
-                    message = TargetedPose(seq, now_ns, act_ns, *predicted, *target, *self.model.snapshot())
-                else:
-                    left, right = self.law.commands(predicted, target, self.model)
-                    message = WheelCommand(seq, now_ns, left, right)
+            parts["prediction"] = (act_ns, *pose)
+            if row.controller_runs("target"):
+                target = self.selector.target_for(pose)
+                parts["target"] = target
+                if row.controller_runs("control"):
+                    left, right = parts["wheels"] = self.law.commands(pose, target, self.model)
                     if self.delay_predictor.feedback:
                         self._pending.append((seq, now_ns, left, right))
                     else:
                         # Assumed to act after the predicted delay, and never corrected.
                         self.history.add(act_ns, left, right)
                         self.history_known_until_ns = act_ns
+        message = row.stage_message(seq, now_ns, *chain.from_iterable(parts[p] for p in row.stage_parts))
         self._sent_ns[seq] = now_ns
         if len(self._sent_ns) > 512:
             del self._sent_ns[next(iter(self._sent_ns))]
         self._outgoing.append(("robot", message))
-        self._events.append(ev.StageSent(now_ns, seq, cut))
+        self._events.append(ev.StageSent(now_ns, seq, row.index))
         self.strategy.on_sent(seq, now_ns)

@@ -1,59 +1,35 @@
-"""The five control steps as small pure objects, and where the pipeline is cut.
+"""The five control steps as small pure objects.
 
     1 estimate     the pose from the latest observation          PoseEstimator
     2 error_model  update the slip model from observed motion    SlipLearner
-    3 predict      the pose when the next command acts           predict_pose
-    4 target       the point on the path to aim for              TargetSelector (trajectory.py)
-    5 control      wheel speeds with slip compensation           ControlLaw (control.py)
+    3 predict      the pose when the next command acts           Predictor, predict_pose
+    4 target       the point on the path to aim for              TargetSelector (model/trajectory.py)
+    5 control      wheel speeds with slip compensation           ControlLaw (model/control.py)
 
-`Placement.cut` = k means the controller runs steps 1..k and the robot k+1..5;
-the message type that crosses the wireless link is messages.STAGE_MESSAGES[k].
+Where the pipeline is cut, and what each side runs and sends, is the table in
+wiremote.nodes.cuts (`Placement` is re-exported here for its importers).
 """
 
 from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
 
 from wiremote.model.kinematics import Pose, RobotParams, wrap_angle
 from wiremote.model.slip import BinnedErrorModel, estimate_slip
-from wiremote.nodes.messages import STAGE_MESSAGES
+from wiremote.nodes.cuts import ARCHITECTURES, STEPS, Placement  # re-exported: importers predate cuts.py
 
-ARCHITECTURES = {"robot": 0, "controller": 5}
-STEPS = ("estimate", "error_model", "predict", "target", "control")
-
-
-@dataclass(frozen=True)
-class Placement:
-    cut: int  # the controller runs steps 1..cut, the robot cut+1..5
-
-    def __post_init__(self) -> None:
-        if not 0 <= self.cut <= 5:
-            raise ValueError(f"a cut index is 0..5, got {self.cut}")
-
-    @classmethod
-    def parse(cls, value: str | int) -> Placement:
-        if isinstance(value, str) and value in ARCHITECTURES:
-            return cls(ARCHITECTURES[value])
-        try:
-            return cls(int(value))
-        except (TypeError, ValueError):
-            raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}") from None
-
-    @property
-    def name(self) -> str:
-        for name, cut in ARCHITECTURES.items():
-            if cut == self.cut:
-                return name
-        return f"cut{self.cut}"
-
-    def controller_runs(self, step: int) -> bool:
-        return step <= self.cut
-
-    @property
-    def stage_message(self) -> type:
-        return STAGE_MESSAGES[self.cut]
+__all__ = [
+    "ARCHITECTURES",
+    "STEPS",
+    "CommandHistory",
+    "Placement",
+    "PoseEstimator",
+    "Predictor",
+    "SlipLearner",
+    "expected_segments",
+    "predict_pose",
+]
 
 
 class CommandHistory:

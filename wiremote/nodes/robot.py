@@ -1,4 +1,8 @@
-"""The robot node: runs steps k+1..5 every tick, applies the wheel speeds, reports its status."""
+"""The robot node: runs steps k+1..5 every tick, applies the wheel speeds, reports its status.
+
+Which steps it runs and what the stage message carries is its placement's row
+of the cut table (wiremote.nodes.cuts); nothing here branches on the cut index.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ from wiremote.model.kinematics import Pose, RobotParams
 from wiremote.model.slip import BinnedErrorModel, SlipTable
 from wiremote.model.trajectory import ReferencePath, TargetSelector
 from wiremote.nodes import events as ev
+from wiremote.nodes.cuts import Placement
 from wiremote.nodes.messages import (
     AppliedCommand,
     RobotStatus,
@@ -21,15 +26,15 @@ from wiremote.nodes.node import (
     Node,
     SyncParams,
 )
-from wiremote.nodes.pipeline import CommandHistory, Placement, PoseEstimator, Predictor, SlipLearner
+from wiremote.nodes.pipeline import CommandHistory, PoseEstimator, Predictor, SlipLearner
 
 
 class RobotNode(Node):
     """Applies wheel commands every tick, running steps cut+1..5 itself.
 
-    It carries no sensors: the pose it works from (cuts 0-2) is the camera's,
-    relayed by the controller, and it knows exactly which commands it applied
-    since, which is what makes robot-side prediction accurate.
+    It carries no sensors: the pose it works from (when it runs step 3) is the
+    camera's, relayed by the controller, and it knows exactly which commands it
+    applied since, which is what makes robot-side prediction accurate.
     """
 
     name = "robot"
@@ -47,12 +52,13 @@ class RobotNode(Node):
         start_ns: int,
         status_history: int = 8,
     ):
-        # Capture times arrive in the controller's clock only below cut 3.
-        super().__init__(sync, ("controller",) if placement.cut <= 2 else (), start_ns)
+        self.row = row = placement.row
+        super().__init__(sync, row.robot_syncs_with, start_ns)
         self.placement = placement
         self.robot = robot
         self.cut = placement.cut
-        self.stage_type = placement.stage_message
+        self.stage_type = row.stage_message
+        self._acts_every_tick = row.robot_acts_every_tick
         self.tick_ns = int(robot.tick_ms * 1e6)
         self.timeout_ns = int(robot.command_timeout_ms * 1e6)
         self.estimator = PoseEstimator(robot.max_wheel_speed_mm_s)
@@ -70,7 +76,8 @@ class RobotNode(Node):
         self._latest_fresh = False  # not yet acted on
         self._last_input_ns: int | None = None
         self._stopped = True
-        self._estimate: tuple[int, Pose] | None = None  # cuts 0-2: (capture in our clock, pose)
+        # When the stage message carries the observation: (capture in our clock, pose).
+        self._estimate: tuple[int, Pose] | None = None
         self._echoes: list[tuple[int, int]] = []  # (seq, received) since the last status
 
     def next_timer_ns(self) -> int:
@@ -90,35 +97,39 @@ class RobotNode(Node):
             # An older message never overrides a newer one.
             self._reject(now_ns, "outdated", f"stage {message.seq}")
             return
-        if self.cut <= 2:
-            clock = self.peer_clocks["controller"]
-            if not clock.synced:
-                return
-            capture_ns = clock.to_local(message.capture_ns)
-            pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
-            if self._estimate is not None and capture_ns <= self._estimate[0]:
-                # The same observation again (the stream repeats it until a new one comes).
-                self._latest, self._newest_stage_seq = message, message.seq
-                self._echo(message.seq, now_ns)
-                return
-            if self.cut == 0:
-                pose = self.estimator.estimate(capture_ns, pose)
-                if pose is None:
-                    self._reject(now_ns, "implausible", f"observation {message.obs_seq}")
-                    return
-            if self.cut == 2:
-                self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
-            self._estimate = (capture_ns, pose)
-            self._events.append(ev.ObservationUsed(now_ns, message.obs_seq, now_ns - capture_ns))
-            if self.cut <= 1:
-                for (wheel, b), error in self.learner.add(capture_ns, pose, self.history).items():
-                    self._events.append(
-                        ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b])
-                    )
+        row = self.row
+        if row.carries("observation") and not self._take_observation(message, now_ns):
+            return
+        if row.carries("slip"):
+            self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
         self._latest, self._latest_fresh = message, True
         self._newest_stage_seq = message.seq
         self._last_input_ns = now_ns
         self._echo(message.seq, now_ns)
+
+    def _take_observation(self, message, now_ns: int) -> bool:
+        """Steps 1..k on the observation a stage message carries; False: nothing new to act on."""
+        clock = self.peer_clocks["controller"]
+        if not clock.synced:
+            return False
+        capture_ns = clock.to_local(message.capture_ns)
+        pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
+        if self._estimate is not None and capture_ns <= self._estimate[0]:
+            # The same observation again (the stream repeats it until a new one comes).
+            self._latest, self._newest_stage_seq = message, message.seq
+            self._echo(message.seq, now_ns)
+            return False
+        if self.row.robot_runs("estimate"):
+            pose = self.estimator.estimate(capture_ns, pose)
+            if pose is None:
+                self._reject(now_ns, "implausible", f"observation {message.obs_seq}")
+                return False
+        self._estimate = (capture_ns, pose)
+        self._events.append(ev.ObservationUsed(now_ns, message.obs_seq, now_ns - capture_ns))
+        if self.row.robot_runs("error_model"):
+            for (wheel, b), error in self.learner.add(capture_ns, pose, self.history).items():
+                self._events.append(ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b]))
+        return True
 
     def _echo(self, seq: int, received_ns: int) -> None:
         if len(self._echoes) < MAX_ECHOES_PER_STATUS:  # beyond that the stream is far too fast
@@ -163,24 +174,23 @@ class RobotNode(Node):
         self._outgoing.append(("controller", status))
 
     def _decide(self, now_ns: int) -> tuple[tuple[float, float], int]:
-        message = self._latest
-        cut = self.cut
-        if cut >= 3 and not self._latest_fresh:
+        """Steps k+1..5 on the newest stage message: the wheel speeds and the seq they come from."""
+        if not self._acts_every_tick and not self._latest_fresh:
+            # Each message is acted on once; the wheels hold until the next.
             return self.wheels, self._applied[-1].source_seq if self._applied else -1
         self._latest_fresh = False
-        if cut == 5:
-            return (message.left_mm_s, message.right_mm_s), message.seq
-        if cut >= 3:
-            self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
+        message = self._latest
+        row = self.row
+        if row.robot_runs("predict"):
+            # From the capture to now with the commands we know we applied: our history is final.
+            capture_ns, pose = self._estimate
+            pose = self.pose_predictor.predict(capture_ns, pose, now_ns, self.history, self.model, now_ns)
+        elif row.carries("prediction"):
             pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
-            if cut == 4:
-                target = (message.target_x_mm, message.target_y_mm)
-            else:
-                target = self.selector.target_for(pose)
-            return self.law.commands(pose, target, self.model), message.seq
-        # Cuts 0-2: predict from the capture to now with the commands we know we applied.
-        capture_ns, pose = self._estimate
-        # Our own history is final up to now.
-        predicted = self.pose_predictor.predict(capture_ns, pose, now_ns, self.history, self.model, now_ns)
-        target = self.selector.target_for(predicted)
-        return self.law.commands(predicted, target, self.model), message.seq
+        else:
+            return (message.left_mm_s, message.right_mm_s), message.seq
+        if row.robot_runs("target"):
+            target = self.selector.target_for(pose)
+        else:
+            target = (message.target_x_mm, message.target_y_mm)
+        return self.law.commands(pose, target, self.model), message.seq

@@ -1,0 +1,137 @@
+"""Where the five control steps are cut, as one table the nodes read instead of branching.
+
+Cut k: the controller runs steps 1..k, the robot k+1..5, and what step k
+produced crosses the wireless link as the cut's stage message. Everything a
+node does differently per cut follows from its row of `CUTS`:
+
+    cut  controller              robot                     stage message        carries
+    0    —                       estimate..control         RelayedObservation   observation
+    1    estimate                error_model..control      PoseEstimate         observation
+    2    estimate, error_model   predict..control          ModelledPose         observation, slip
+    3    ..predict               target, control           PredictedPose        prediction, slip
+    4    ..target                control                   TargetedPose         prediction, target, slip
+    5    ..control               (applies the wheels)      WheelCommand         wheels
+
+A stage message is (seq, sent_ns, *parts): each part a run of its fields, in
+order (`STAGE_PARTS`), so a node builds and reads it from the row alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from wiremote.nodes.messages import (
+    ModelledPose,
+    PoseEstimate,
+    PredictedPose,
+    RelayedObservation,
+    TargetedPose,
+    WheelCommand,
+)
+
+STEPS = ("estimate", "error_model", "predict", "target", "control")
+ARCHITECTURES = {"robot": 0, "controller": 5}
+
+# The fields of each part of a stage message, after (seq, sent_ns).
+STAGE_PARTS = {
+    # The camera's observation, its capture time in the controller's clock (estimated from cut 1 on).
+    "observation": ("obs_seq", "capture_ns", "x_mm", "y_mm", "theta_rad"),
+    # Step 3's pose, for the time the robot will act on it (controller's clock).
+    "prediction": ("act_ns", "x_mm", "y_mm", "theta_rad"),
+    # Step 4's point on the path.
+    "target": ("target_x_mm", "target_y_mm"),
+    # Step 2's model: the per-bin mean errors, left and right wheel.
+    "slip": ("slip_left_mm_s", "slip_right_mm_s"),
+    # Step 5's commanded speeds v'.
+    "wheels": ("left_mm_s", "right_mm_s"),
+}
+
+
+@dataclass(frozen=True)
+class Cut:
+    """One row of the table: what each side of cut `index` runs, sends and synchronises."""
+
+    index: int
+    controller_steps: tuple[str, ...]
+    robot_steps: tuple[str, ...]
+    stage_message: type
+    stage_parts: tuple[str, ...]  # what the stage message carries, in field order
+    # Whose clock each node estimates: the controller converts the camera's capture
+    # times and the robot's reports; the robot converts capture times only when the
+    # stage message carries an observation.
+    controller_syncs_with: tuple[str, ...]
+    robot_syncs_with: tuple[str, ...]
+
+    def controller_runs(self, step: str) -> bool:
+        """Whether the controller runs `step` (one of STEPS)."""
+        return step in self.controller_steps
+
+    def robot_runs(self, step: str) -> bool:
+        """Whether the robot runs `step` (one of STEPS)."""
+        return step in self.robot_steps
+
+    def carries(self, part: str) -> bool:
+        """Whether the stage message carries `part` (a key of STAGE_PARTS)."""
+        return part in self.stage_parts
+
+    @property
+    def robot_acts_every_tick(self) -> bool:
+        """The robot predicts itself to each tick from the last observation; otherwise it acts
+        once on each stage message and holds the wheels until the next."""
+        return self.robot_runs("predict")
+
+    @property
+    def controller_commands(self) -> bool:
+        """The controller decides the wheel speeds, so it can log what it sent (architecture 1)."""
+        return self.controller_runs("control")
+
+
+_CONTROLLER_PEERS = ("camera", "robot")
+
+CUTS = (
+    Cut(0, (), STEPS, RelayedObservation, ("observation",), _CONTROLLER_PEERS, ("controller",)),
+    Cut(1, STEPS[:1], STEPS[1:], PoseEstimate, ("observation",), _CONTROLLER_PEERS, ("controller",)),
+    Cut(2, STEPS[:2], STEPS[2:], ModelledPose, ("observation", "slip"), _CONTROLLER_PEERS, ("controller",)),
+    Cut(3, STEPS[:3], STEPS[3:], PredictedPose, ("prediction", "slip"), _CONTROLLER_PEERS, ()),
+    Cut(4, STEPS[:4], STEPS[4:], TargetedPose, ("prediction", "target", "slip"), _CONTROLLER_PEERS, ()),
+    Cut(5, STEPS, (), WheelCommand, ("wheels",), _CONTROLLER_PEERS, ()),
+)
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the pipeline is cut: the controller runs steps 1..cut, the robot cut+1..5."""
+
+    cut: int
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.cut <= 5:
+            raise ValueError(f"a cut index is 0..5, got {self.cut}")
+
+    @classmethod
+    def parse(cls, value: str | int) -> Placement:
+        """'controller', 'robot' or a cut index 0..5 (an int or its digits)."""
+        if isinstance(value, str) and value in ARCHITECTURES:
+            return cls(ARCHITECTURES[value])
+        try:
+            return cls(int(value))
+        except (TypeError, ValueError):
+            raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}") from None
+
+    @property
+    def name(self) -> str:
+        """The architecture's name: 'robot', 'controller' or 'cutK'."""
+        for name, cut in ARCHITECTURES.items():
+            if cut == self.cut:
+                return name
+        return f"cut{self.cut}"
+
+    @property
+    def row(self) -> Cut:
+        """This cut's row of CUTS."""
+        return CUTS[self.cut]
+
+    @property
+    def stage_message(self) -> type:
+        """The message type that crosses the wireless link."""
+        return CUTS[self.cut].stage_message
