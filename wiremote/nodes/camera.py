@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from wiremote.model.kinematics import Pose
+from wiremote.nodes.clock import next_slot_ns
 from wiremote.nodes.messages import (
     Observation,
 )
@@ -50,9 +51,7 @@ class CameraNode(Node):
         x, y, theta = true_pose
         obs = Observation(self._next_seq("observation"), now_ns, now_ns, x + nx, y + ny, theta + nt)
         self._outgoing.append(("controller", obs))
-        self._capture_due_ns += self.period_ns
-        if self._capture_due_ns <= now_ns:  # fell behind: skip frames, do not burst
-            self._capture_due_ns = now_ns + self.period_ns
+        self._capture_due_ns = next_slot_ns(self._capture_due_ns, self.period_ns, now_ns)
 
     def handle_message(self, peer: str, message, now_ns: int) -> None:
         if not self._handle_sync(peer, message, now_ns):

@@ -1,4 +1,4 @@
-"""Per-node clocks and an NTP-style estimator of a peer's clock.
+"""Per-node clocks, an NTP-style estimator of a peer's clock, and periodic schedules.
 
 No node may assume that hosts share a clock. A node that needs a peer's
 timestamps runs a `PeerClock` fed by four-timestamp exchanges (SyncRequest /
@@ -90,3 +90,19 @@ class PeerClock:
     @property
     def drift_ppm(self) -> float:
         return self._drift * 1e6
+
+
+def next_slot_ns(due_ns: int, period_ns: int, now_ns: int, *, on_grid: bool = False) -> int:
+    """The deadline after `due_ns` on a periodic schedule, acted on at `now_ns`.
+
+    Absolute schedule: a late action does not shift the later ones. An action
+    later than a whole period skips the missed slots instead of bursting to
+    catch up: the next deadline is the first after `now_ns`, either on the
+    original grid (`on_grid`: due_ns + n·period) or one period from now.
+    """
+    next_ns = due_ns + period_ns
+    if next_ns > now_ns:
+        return next_ns
+    if on_grid:
+        return now_ns + period_ns - (now_ns - next_ns) % period_ns
+    return now_ns + period_ns

@@ -14,6 +14,7 @@ from wiremote.model.kinematics import Pose, RobotParams
 from wiremote.model.slip import BinnedErrorModel, SlipTable
 from wiremote.model.trajectory import ReferencePath, TargetSelector
 from wiremote.nodes import events as ev
+from wiremote.nodes.clock import next_slot_ns
 from wiremote.nodes.cuts import Placement
 from wiremote.nodes.messages import (
     AppliedCommand,
@@ -147,9 +148,8 @@ class RobotNode(Node):
 
     def _tick(self, now_ns: int) -> None:
         lateness = now_ns - self._tick_due_ns
-        self._tick_due_ns += self.tick_ns
-        if self._tick_due_ns <= now_ns:  # a stall longer than a tick: skip, do not burst
-            self._tick_due_ns = now_ns + self.tick_ns - (now_ns - self._tick_due_ns) % self.tick_ns
+        # A stall longer than a tick skips the missed ticks, keeping to the tick grid.
+        self._tick_due_ns = next_slot_ns(self._tick_due_ns, self.tick_ns, now_ns, on_grid=True)
         silence = now_ns - self._last_input_ns if self._last_input_ns is not None else math.inf
         if silence > self.timeout_ns:
             wheels, source = STOP, -1

@@ -38,6 +38,8 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from wiremote.nodes.clock import next_slot_ns
+
 
 class SendStrategy:
     name = "abstract"
@@ -78,9 +80,7 @@ class FixedPeriod(SendStrategy):
         # Absolute schedule: a late send does not shift the later ones; a send
         # later than a whole period skips the missed slots instead of bursting.
         assert self._deadline_ns is not None
-        self._deadline_ns += self.period_ns
-        if self._deadline_ns <= sent_ns:
-            self._deadline_ns = sent_ns + self.period_ns
+        self._deadline_ns = next_slot_ns(self._deadline_ns, self.period_ns, sent_ns)
 
 
 class _VariablePeriod(SendStrategy):
@@ -121,9 +121,7 @@ class _VariablePeriod(SendStrategy):
     def on_sent(self, seq: int, sent_ns: int) -> None:
         if self._deadline_ns is None:
             self._deadline_ns = sent_ns
-        self._deadline_ns += self.period_ns
-        if self._deadline_ns <= sent_ns:
-            self._deadline_ns = sent_ns + self.period_ns
+        self._deadline_ns = next_slot_ns(self._deadline_ns, self.period_ns, sent_ns)
         self._sent_ns[seq] = sent_ns
         if len(self._sent_ns) > 4096:  # echoes that will never come
             del self._sent_ns[next(iter(self._sent_ns))]
