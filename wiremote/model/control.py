@@ -24,7 +24,7 @@ class ControlLaw:
 
     The slide writes (vl, vr) = (K + A·K·W, K − A·K·W) for an image frame with y
     pointing down; with y up, the robot must turn towards ey > 0, which is
-    (vl, vr) = (K − A·K·W, K + A·K·W). tests/test_control.py proves convergence.
+    (vl, vr) = (K − A·K·W, K + A·K·W). tests/model/test_control.py proves convergence.
     """
 
     def __init__(self, robot: RobotParams, gains: ControlGains) -> None:

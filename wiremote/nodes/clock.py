@@ -84,9 +84,6 @@ class PeerClock:
         guess = peer_ns - self.offset_ns(peer_ns - int(self._offset_ns))
         return int(peer_ns - self.offset_ns(int(guess)))
 
-    def to_peer(self, local_ns: int) -> int:
-        return int(local_ns + self.offset_ns(local_ns))
-
     @property
     def drift_ppm(self) -> float:
         return self._drift * 1e6

@@ -50,7 +50,6 @@ class ControllerNode(Node):
         self.placement = placement
         self.robot = robot
         self.cut = placement.cut
-        self.stage_type = row.stage_message
         self.strategy = strategy
         self.delay_predictor = delay_predictor
         self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)

@@ -52,7 +52,8 @@ class StreamDelay(NamedTuple):
 
 
 class ObservationUsed(NamedTuple):
-    """The node running step 1 accepted an observation (age: now − capture, own clock)."""
+    """A node took a new observation as its latest: the controller at every cut, the robot
+    when the stage message carries one (age: now − capture, own clock)."""
 
     t_ns: int
     obs_seq: int

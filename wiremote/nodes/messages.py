@@ -6,7 +6,8 @@ Times inside a message are in its sender's clock unless a field says otherwise;
 the receiver converts them into its own at the boundary (wiremote.nodes.clock).
 
 The six stage payloads are what crosses the wireless link at each placement cut:
-the controller runs steps 1..k and sends what step k produced.
+the controller runs steps 1..k and sends what step k produced (which parts
+each carries, and in which field order, is the table in wiremote.nodes.cuts).
 """
 
 from __future__ import annotations

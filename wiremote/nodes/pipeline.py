@@ -36,8 +36,9 @@ class CommandHistory:
     """The wheel commands in force over time: (start_ns, left_mm_s, right_mm_s).
 
     The robot's own history is exact; the controller's is what the robot
-    reported, plus (architecture `controller`) the commands it sent and assumes
-    will act after the predicted delay.
+    reported or, when it runs step 5 without applied feedback (the source
+    study's architecture 1, literally), the commands it sent, entered at the
+    time it assumes they act: sending time plus the predicted delay.
     """
 
     def __init__(self, keep_ns: int = 3_000_000_000):
@@ -88,10 +89,6 @@ class CommandHistory:
         out.append(((to_ns - t) * 1e-9, *current))
         return out
 
-    @property
-    def last_start_ns(self) -> int:
-        return self.starts[-1] if self.starts else -1
-
 
 class PoseEstimator:
     """Step 1: the pose from an observation, rejecting physically impossible jumps.
@@ -106,7 +103,6 @@ class PoseEstimator:
         self.reacquire_ns = int(reacquire_s * 1e9)
         self.margin_mm = margin_mm
         self.last: tuple[int, Pose] | None = None
-        self.rejected = 0
 
     def estimate(self, capture_ns: int, pose: Pose) -> Pose | None:
         if self.last is not None:
@@ -116,7 +112,6 @@ class PoseEstimator:
                 return None  # not newer than what we have
             jump = math.hypot(pose.x_mm - p0.x_mm, pose.y_mm - p0.y_mm)
             if jump > self.max_speed_mm_s * dt_s + self.margin_mm and dt_s * 1e9 < self.reacquire_ns:
-                self.rejected += 1
                 return None
         pose = Pose(pose.x_mm, pose.y_mm, wrap_angle(pose.theta_rad))
         self.last = (capture_ns, pose)

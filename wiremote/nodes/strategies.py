@@ -10,10 +10,10 @@ services run the same decisions.
     on_echo(seq, delay_ns, now)   the receiver says `seq` arrived `delay_ns` after it left
 
 The echoes come from the robot's status stream: every robot tick (10 ms) it
-reports the newest stage message it has received and when, which the
-controller converts into its own clock. So `delay_ns` is a clock-synchronised
-one-way delay, a message is echoed at most once per tick (faster sends are
-sub-sampled), and the same seq may be echoed several times (ignored here).
+names each stage message received since its previous status and when (up to
+MAX_ECHOES_PER_STATUS, wiremote.nodes.node), which the controller converts
+into its own clock. So `delay_ns` is a clock-synchronised one-way delay; a
+seq not newer than the last one echoed (a late, reordered message) is ignored.
 
 Strategies:
 
@@ -129,7 +129,7 @@ class _VariablePeriod(SendStrategy):
 
     def on_echo(self, seq: int, delay_ns: int, now_ns: int) -> None:
         if seq <= self._last_echo_seq:
-            return  # the robot repeats its newest seq every tick until a newer one arrives
+            return  # reordered: an older message arrived after a newer one
         self._last_echo_seq = seq
         sent_ns = self._sent_ns.get(seq)
         if sent_ns is None:
@@ -563,7 +563,7 @@ class AgeControl(_VariablePeriod):
     sender uses the exact relations for periodic sending through a FIFO link:
     average age = E[Y²]/(2E[Y]) + E[D] and backlog = E[D]/E[Y] (Little), Y the
     send periods and D the one-way delays of the epoch's messages. This avoids the
-    bias of the robot's echoes, which sub-sample the stream at its 10 ms tick.
+    bias of timing the echoes' arrival, which the robot's 10 ms status tick quantises.
     Reference: Shreedhar, Kaul, Yates, "An Age Control Transport Protocol for
     Delivering Fresh Updates in the Internet-of-Things", IEEE WoWMoM 2019; "ACP+:
     An Age Control Protocol for the Internet", IEEE/ACM ToN 32(4), 2024.
