@@ -30,7 +30,7 @@ import dataclasses
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from wiremote.config.build import controller_node, robot_node
@@ -436,7 +436,6 @@ def test_a_stage_message_is_its_rows_parts_in_field_order():
         assert names == ["seq", "sent_ns", *(name for part in row.stage_parts for name in STAGE_PARTS[part])]
 
 
-@settings(derandomize=True)
 @given(st.one_of(st.integers(0, 5), st.integers(0, 5).map(str), st.sampled_from(["robot", "controller"])))
 def test_the_two_sides_always_run_the_five_steps_in_order(value):
     placement = Placement.parse(value)
