@@ -7,7 +7,6 @@ Which steps it runs and what it sends is its placement's row of the cut table
 from __future__ import annotations
 
 from collections import deque
-from itertools import chain
 
 from wiremote.model.control import ControlGains, ControlLaw
 from wiremote.model.kinematics import Pose, RobotParams
@@ -50,6 +49,14 @@ class ControllerNode(Node):
         self.placement = placement
         self.robot = robot
         self.cut = placement.cut
+        # The row, read once for what runs on every status and send.
+        self._learns = row.controller_runs("error_model")
+        self._predicts = row.controller_runs("predict")
+        self._targets = row.controller_runs("target")
+        self._commands = row.controller_commands
+        self._sends_observation = row.carries("observation")
+        self._sends_slip = row.carries("slip")
+        self._stage_parts = row.stage_parts
         self.strategy = strategy
         self.delay_predictor = delay_predictor
         self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)
@@ -112,7 +119,7 @@ class ControllerNode(Node):
             pose = estimate
         self._latest = (obs.seq, capture_ns, pose)
         self._events.append(ev.ObservationUsed(now_ns, obs.seq, now_ns - capture_ns))
-        if self.row.controller_runs("error_model"):
+        if self._learns:
             self._learn_queue.append((capture_ns, pose))
             self._learn(now_ns)
         if self._stream_due_ns is None:
@@ -124,7 +131,7 @@ class ControllerNode(Node):
             return
         # Without feedback the controller keeps its own log of the commands it sent,
         # which it has only when it runs step 5; otherwise it learns them from the robot.
-        feedback = self.delay_predictor.feedback or not self.row.controller_commands
+        feedback = self.delay_predictor.feedback or not self._commands
         for applied in status.applied:
             if applied.applied_ns <= self._last_applied_robot_ns:
                 continue
@@ -151,7 +158,7 @@ class ControllerNode(Node):
             sent = self._sent_ns.get(echo_seq)
             if sent is not None:
                 self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
-        if self.row.controller_runs("error_model"):
+        if self._learns:
             self._learn(now_ns)
 
     def peer_restarted(self, peer: str, now_ns: int) -> None:
@@ -174,11 +181,12 @@ class ControllerNode(Node):
         assert self._latest is not None
         obs_seq, capture_ns, pose = self._latest
         seq = self._next_seq("stage")
-        row = self.row
-        parts: dict[str, tuple] = {"observation": (obs_seq, capture_ns, *pose)}
-        if row.carries("slip"):
+        parts: dict[str, tuple] = {}
+        if self._sends_observation:
+            parts["observation"] = (obs_seq, capture_ns, *pose)
+        if self._sends_slip:
             parts["slip"] = self.model.snapshot()
-        if row.controller_runs("predict"):
+        if self._predicts:
             act_ns = now_ns + self.predicted_delay_ns
             assumed = [(sent + self.predicted_delay_ns, (l, r)) for _, sent, l, r in self._pending]
             # Reported history is final up to the last status; pending commands are assumptions.
@@ -187,10 +195,10 @@ class ControllerNode(Node):
                 capture_ns, pose, act_ns, self.history, self.model, settled, assumed
             )
             parts["prediction"] = (act_ns, *pose)
-            if row.controller_runs("target"):
+            if self._targets:
                 target = self.selector.target_for(pose)
                 parts["target"] = target
-                if row.controller_runs("control"):
+                if self._commands:
                     left, right = parts["wheels"] = self.law.commands(pose, target, self.model)
                     if self.delay_predictor.feedback:
                         self._pending.append((seq, now_ns, left, right))
@@ -198,10 +206,13 @@ class ControllerNode(Node):
                         # Assumed to act after the predicted delay, and never corrected.
                         self.history.add(act_ns, left, right)
                         self.history_known_until_ns = act_ns
-        message = row.stage_message(seq, now_ns, *chain.from_iterable(parts[p] for p in row.stage_parts))
+        values = (seq, now_ns)
+        for part in self._stage_parts:
+            values += parts[part]
+        message = self.row.stage_message(*values)
         self._sent_ns[seq] = now_ns
         if len(self._sent_ns) > 512:
             del self._sent_ns[next(iter(self._sent_ns))]
         self._outgoing.append(("robot", message))
-        self._events.append(ev.StageSent(now_ns, seq, row.index))
+        self._events.append(ev.StageSent(now_ns, seq, self.cut))
         self.strategy.on_sent(seq, now_ns)

@@ -59,6 +59,12 @@ class RobotNode(Node):
         self.robot = robot
         self.cut = placement.cut
         self.stage_type = row.stage_message
+        # The row, read once (these run on every message and tick).
+        self._takes_observation = row.carries("observation")
+        self._takes_slip = row.carries("slip")
+        self._takes_prediction = row.carries("prediction")
+        self._runs_predict = row.robot_runs("predict")
+        self._runs_target = row.robot_runs("target")
         self._acts_every_tick = row.robot_acts_every_tick
         self.tick_ns = int(robot.tick_ms * 1e6)
         self.timeout_ns = int(robot.command_timeout_ms * 1e6)
@@ -98,10 +104,9 @@ class RobotNode(Node):
             # An older message never overrides a newer one.
             self._reject(now_ns, "outdated", f"stage {message.seq}")
             return
-        row = self.row
-        if row.carries("observation") and not self._take_observation(message, now_ns):
+        if self._takes_observation and not self._take_observation(message, now_ns):
             return
-        if row.carries("slip"):
+        if self._takes_slip:
             self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
         self._latest, self._latest_fresh = message, True
         self._newest_stage_seq = message.seq
@@ -180,16 +185,15 @@ class RobotNode(Node):
             return self.wheels, self._applied[-1].source_seq if self._applied else -1
         self._latest_fresh = False
         message = self._latest
-        row = self.row
-        if row.robot_runs("predict"):
+        if self._runs_predict:
             # From the capture to now with the commands we know we applied: our history is final.
             capture_ns, pose = self._estimate
             pose = self.pose_predictor.predict(capture_ns, pose, now_ns, self.history, self.model, now_ns)
-        elif row.carries("prediction"):
+        elif self._takes_prediction:
             pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
         else:
             return (message.left_mm_s, message.right_mm_s), message.seq
-        if row.robot_runs("target"):
+        if self._runs_target:
             target = self.selector.target_for(pose)
         else:
             target = (message.target_x_mm, message.target_y_mm)
