@@ -34,11 +34,10 @@ _RATE_UNITS_BIT_S = {
 _NUMBER = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(.*)$", re.ASCII)  # ASCII digits only
 
 # Bounds no real experiment reaches and the models below handle without overflow: a time of at most
-# an hour, a rate between 1 bit/s and 1 Tbit/s, an integer (limit, seed, gap, sizes) below 2**62.
+# an hour, a rate between 1 bit/s and 1 Tbit/s, an integer (limit, gap, sizes) below 2**62, a seed below 2**63.
 MAX_TIME_MS = 3_600_000.0
 MIN_RATE_BIT_S = 1.0
 MAX_RATE_BIT_S = 1e12
-MAX_INT = 2**62
 
 
 class ProfileError(ValueError):
@@ -223,12 +222,13 @@ def parse_rate_bit_s(token: str) -> float:
     return value
 
 
-def _parse_int(token: str, what: str, signed: bool = False) -> int:
+def _parse_int(token: str, what: str, signed: bool = False, bits: int = 62) -> int:
+    """A decimal integer of ASCII digits, |value| < 2**bits (2**62 unless the field is wider)."""
     if not re.fullmatch(r"[+-]?\d+" if signed else r"\+?\d+", token, re.ASCII):
         raise ProfileError(token, f"{what} takes {'an' if signed else 'a non-negative'} integer")
     value = int(token)
-    if abs(value) >= MAX_INT:
-        raise ProfileError(token, f"{what} must be below 2**62")
+    if abs(value) >= 1 << bits:
+        raise ProfileError(token, f"{what} must be below 2**{bits}")
     return value
 
 
@@ -380,7 +380,7 @@ def parse_profile(text: str, base_dir: str | None = None) -> Profile:
             f["order"] = token.lower()
         elif kw == "seed":
             once("seed", word)
-            f["seed"] = _parse_int(w.value(word), "seed")
+            f["seed"] = _parse_int(w.value(word), "seed", bits=63)  # as `proxy --seed`: any int64 ≥ 0
         else:
             raise ProfileError(word, "unknown netem keyword")
 

@@ -174,6 +174,7 @@ INVALID = [
     ("slot 1e300ms", "1e300ms"),
     ("service exp 1e300ms", "1e300ms"),
     ("limit 99999999999999999999999", "99999999999999999999999"),
+    ("seed 9223372036854775808", "9223372036854775808"),
     ("delay \uff15ms", "\uff15ms"),
     ("limit \u0661\u0660", "\u0661\u0660"),
 ]
@@ -258,7 +259,7 @@ def profile_texts(draw):
     if fifo:
         parts.append("order fifo")
     if draw(st.booleans()):
-        parts.append(f"seed {draw(st.integers(0, 2**63))}")
+        parts.append(f"seed {draw(st.integers(0, 2**63 - 1))}")
     order = draw(st.permutations(parts))
     return " ".join(order)
 
