@@ -59,7 +59,11 @@ API; --control-token-file FILE makes every request need "Authorization: Bearer
 TOKEN" (401 otherwise), and is required for a non-loopback --control:
   GET /profile, PUT /profile/up|down {"netem": "..."} (400 and no change if it
   does not parse), GET /stats, POST /reset (zero statistics, restore the
-  startup profiles and seeds).
+  startup profiles and seeds); GET /metrics (Prometheus text format, with
+  prometheus-client installed; the token applies to it too); and a
+  Toxiproxy-compatible API (/version, /proxies, /proxies/NAME/toxics, /populate;
+  see netem/TOXIPROXY.md). With --control and neither --listen nor --upstream,
+  the proxy starts with no link and hosts any number created through /proxies.
 SIGINT/SIGTERM stop the proxy and print a statistics summary on stderr.
 """
 
@@ -150,16 +154,23 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--listen",
         type=_address,
-        required=True,
+        default=None,
         metavar="H:P",
-        help="address the clients send to (port 0: any free port)",
+        help="address the clients send to (port 0: any free port); without --listen and --upstream, "
+        "the proxy starts with no link and hosts those created through --control's Toxiproxy API",
     )
     parser.add_argument(
         "--upstream",
         type=_address,
-        required=True,
+        default=None,
         metavar="H:P",
         help="address the datagrams are forwarded to",
+    )
+    parser.add_argument(
+        "--name",
+        default="proxy",
+        metavar="NAME",
+        help="the link's name in the Toxiproxy API and the metrics' `proxy` label (default proxy)",
     )
     parser.add_argument(
         "--netem",
@@ -326,7 +337,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
-    """Raises ProfileError naming the token of a bad profile."""
+    """Raises ProfileError naming the token of a bad profile. Needs --listen and --upstream."""
     up = parse_profile(args.netem)
     down = up if args.netem_down is None else parse_profile(args.netem_down)
     return ProxyConfig(
@@ -345,8 +356,14 @@ def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
 def run_proxy_command(args: argparse.Namespace) -> int:
     """`proxy`: run the proxy until a signal; the exit status (2: a bad profile)."""
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    if (args.listen is None) != (args.upstream is None) or (args.listen is None and args.control is None):
+        print(
+            "wiremote proxy: give --listen and --upstream, or --control alone (a Toxiproxy-style server)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
     try:
-        config = proxy_config_from_args(args)
+        config = None if args.listen is None else proxy_config_from_args(args)
     except ProfileError as exc:
         which = "--netem" if _fails(args.netem) else "--netem-down"
         print(f"wiremote proxy: bad {which} profile: {exc}", file=sys.stderr)
@@ -357,7 +374,7 @@ def run_proxy_command(args: argparse.Namespace) -> int:
         print(f"wiremote proxy: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return _run_loop(serve_proxy(config, args.control, token))
+        return _run_loop(serve_proxy(config, args.control, token, args.name, args.seed))
     except KeyboardInterrupt:  # a second Ctrl-C while shutting down
         return 0
     except OSError as exc:  # e.g. the address is in use
@@ -373,28 +390,47 @@ def _fails(text: str) -> bool:
     return False
 
 
-async def serve_proxy(config: ProxyConfig, control: Address | None, token: str | None = None) -> int:
-    """Run until SIGINT/SIGTERM; print the ready line on stdout and a summary on stderr."""
+async def serve_proxy(
+    config: ProxyConfig | None,
+    control: Address | None,
+    token: str | None = None,
+    name: str = "proxy",
+    seed: int = 0,
+) -> int:
+    """Run until SIGINT/SIGTERM; print the ready line on stdout and a summary on stderr.
+
+    `config` None: no startup link, only the control API (whose Toxiproxy routes add links)."""
     from netem.control import ControlServer
 
-    proxy = UdpProxy(config)
-    await proxy.start()
+    proxy = None if config is None else UdpProxy(config)
+    if proxy is not None:
+        await proxy.start()
     server = None
     try:
         if control is not None:
-            server = ControlServer(proxy, control, token)
+            server = ControlServer(proxy, control, token, name=name, seed=seed)
             await server.start()
-        ready = f"proxy ready: listen={proxy.listen_address} upstream={config.upstream}"
-        if server is not None:
-            ready += f" control={server.bound_address}"
-        print(ready + f' up="{proxy.up.profile.text}" down="{proxy.down.profile.text}"', flush=True)
+        if proxy is None:
+            assert server is not None  # the command line asks for --control then
+            print(f"proxy ready: control={server.bound_address} (no link: create them through /proxies)")
+        else:
+            assert config is not None
+            ready = f"proxy ready: listen={proxy.listen_address} upstream={config.upstream}"
+            if server is not None:
+                ready += f" control={server.bound_address}"
+            print(ready + f' up="{proxy.up.profile.text}" down="{proxy.down.profile.text}"', flush=True)
         await _wait_for_signal()
     finally:
         if server is not None:
             await server.stop()
-        summary = format_summary(proxy.stats())
-        await proxy.stop()
-        print(summary, file=sys.stderr, flush=True)
+            if server.startup is not None:  # a disable/enable through the API replaces the startup proxy
+                if server.startup.proxy is not proxy and server.startup.proxy is not None:
+                    await server.startup.proxy.stop()
+                proxy = server.startup.proxy or proxy
+        if proxy is not None:
+            summary = format_summary(proxy.stats())
+            await proxy.stop()
+            print(summary, file=sys.stderr, flush=True)
     return 0
 
 

@@ -35,6 +35,7 @@ from typing import Any
 
 from netem.profile import ProfileError, parse_profile
 from netem.proxy import Address, UdpProxy
+from netem.toxiproxy import ApiError, ToxiproxyApi
 
 log = logging.getLogger(__name__)
 
@@ -45,19 +46,24 @@ MAX_BODY_BYTES = 65536
 MAX_JSON_DEPTH = 16  # {"netem": "..."} needs 1
 MAX_CONNECTIONS = 64  # served at once; more are closed without a reply
 REQUEST_TIMEOUT_S = 5.0
+JSON = "application/json"
 
 _REASONS = {
     200: "OK",
+    201: "Created",
+    204: "No Content",
     400: "Bad Request",
     401: "Unauthorized",
     404: "Not Found",
     405: "Method Not Allowed",
+    409: "Conflict",
     408: "Request Timeout",
     411: "Length Required",
     413: "Content Too Large",
     414: "URI Too Long",
     431: "Request Header Fields Too Large",
     500: "Internal Server Error",
+    501: "Not Implemented",
 }
 
 
@@ -80,10 +86,21 @@ def is_loopback(host: str) -> bool:
 
 
 class ControlServer:
-    """The control API of one proxy; `token` None serves without authentication."""
+    """The control API of one process's proxies; `token` None serves without authentication.
 
-    def __init__(self, proxy: UdpProxy, address: Address, token: str | None = None):
-        self.proxy = proxy
+    `proxy` is the proxy the process was started with (the JSON routes act on it), adopted
+    into the Toxiproxy API under `name`; None serves the Toxiproxy API alone, whose proxies
+    are all created through it (`wiremote proxy --control H:P` without --listen).
+    """
+
+    def __init__(
+        self,
+        proxy: UdpProxy | None,
+        address: Address,
+        token: str | None = None,
+        name: str = "proxy",
+        seed: int = 0,
+    ):
         self.address = address
         self.requests = 0
         self.errors = 0
@@ -92,6 +109,17 @@ class ControlServer:
         self.active = 0
         self._expected = None if token is None else f"Bearer {token}".encode()
         self._server: asyncio.Server | None = None
+        self.api = ToxiproxyApi(seed if proxy is None else proxy.config.seed)
+        self.startup = None if proxy is None else self.api.adopt(name, proxy)
+
+    @property
+    def proxy(self) -> UdpProxy:
+        """The startup proxy, which the JSON routes act on; a 404 when there is none (any more)."""
+        if self.startup is None:
+            raise HttpError(404, "this process has no startup link: use the Toxiproxy API (/proxies)")
+        if self.api.proxies.get(self.startup.name) is not self.startup or self.startup.proxy is None:
+            raise HttpError(404, f"the startup link {self.startup.name!r} is deleted or disabled")
+        return self.startup.proxy
 
     @property
     def bound_address(self) -> Address:
@@ -108,10 +136,13 @@ class ControlServer:
         )
 
     async def stop(self) -> None:
-        """Stop listening and wait for the server to close."""
+        """Stop listening and wait for the server to close; the proxies created through the API stop."""
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
+        for hosted in list(self.api.proxies.values()):
+            if hosted is not self.startup:  # the startup proxy is its owner's to stop
+                await self.api.delete(hosted)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if self.active >= MAX_CONNECTIONS:
@@ -122,19 +153,21 @@ class ControlServer:
         self.requests += 1
         try:
             try:
-                method, path, headers, body = await asyncio.wait_for(_read_request(reader), REQUEST_TIMEOUT_S)
+                method, path, headers, body = await asyncio.wait_for(read_request(reader), REQUEST_TIMEOUT_S)
                 self.authorize(headers)
-                status, payload = self.handle(method, path, body)
+                status, payload, content_type = await self.dispatch(method, path, body)
             except HttpError as exc:
-                status, payload = exc.status, {"error": str(exc)}
+                status, payload, content_type = exc.status, {"error": str(exc)}, JSON
+            except ApiError as exc:  # Toxiproxy's error body
+                status, payload, content_type = exc.status, {"error": str(exc), "status": exc.status}, JSON
             except TimeoutError:
-                status, payload = 408, {"error": "request not complete in time"}
+                status, payload, content_type = 408, {"error": "request not complete in time"}, JSON
             except Exception as exc:  # a bug must not stop the proxy
                 log.error("control request failed: %s: %s", type(exc).__name__, exc)
-                status, payload = 500, {"error": f"internal error: {type(exc).__name__}"}
+                status, payload, content_type = 500, {"error": f"internal error: {type(exc).__name__}"}, JSON
             if status >= 400:
                 self.errors += 1
-            writer.write(_response(status, payload))
+            writer.write(http_response(status, payload, content_type))
             await writer.drain()
         except (ConnectionError, OSError):
             self.errors += 1
@@ -153,6 +186,28 @@ class ControlServer:
             self.unauthorized += 1
             raise HttpError(401, "missing or wrong Authorization: Bearer token")
 
+    async def dispatch(self, method: str, path: str, body: bytes) -> tuple[int, Any, str]:
+        """Route one request: (status, body, content type). /metrics and the Toxiproxy routes here,
+        the JSON routes in `handle`. Raises HttpError or ApiError for 4xx."""
+        path = path.split("?", 1)[0].rstrip("/") or "/"
+        if path == "/metrics":
+            _allow(method, "GET")
+            from netem import metrics
+
+            if not metrics.available():
+                raise HttpError(501, metrics.MISSING)
+            text = metrics.exposition(lambda: metrics.proxy_families(self.api.running()))
+            return 200, text, metrics.CONTENT_TYPE
+        if self.api.matches(path):
+            status, payload = await self.api.handle(method, path, body)
+            return status, payload, JSON
+        if path == "/reset" and method == "POST":
+            await self.api.reset()  # Toxiproxy's part: every proxy enabled, every toxic removed
+            if self.startup is None:
+                return 204, None, JSON  # as Toxiproxy's server answers
+        status, payload = self.handle(method, path, body)
+        return status, payload, JSON
+
     def handle(self, method: str, path: str, body: bytes) -> tuple[int, dict[str, Any]]:
         """Route one request; returns (status, JSON object). Raises HttpError for 4xx."""
         path = path.split("?", 1)[0].rstrip("/") or "/"
@@ -169,7 +224,8 @@ class ControlServer:
                 profile = parse_profile(text)
             except ProfileError as exc:
                 raise HttpError(400, str(exc)) from None
-            self.proxy.links[direction].set_profile(profile)
+            assert self.startup is not None  # self.proxy checked it
+            self.api.set_base(self.startup, direction, profile)
             log.info("profile %s: %r", direction, profile.text)
             return 200, self.proxy.profiles()
         if path == "/stats":
@@ -182,6 +238,8 @@ class ControlServer:
         if path == "/reset":
             _allow(method, "POST")
             self.proxy.reset()
+            assert self.startup is not None  # self.proxy checked it
+            self.startup.base = {"up": self.proxy.up.profile, "down": self.proxy.down.profile}
             return 200, {"reset": True, **self.proxy.profiles()}
         raise HttpError(404, f"no such resource {path!r}")
 
@@ -230,7 +288,7 @@ def _json_field(body: bytes, name: str) -> str:
     return value
 
 
-async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
+async def read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
     try:
         head = await reader.readuntil(b"\r\n\r\n")
     except asyncio.LimitOverrunError:
@@ -273,11 +331,17 @@ async def _read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[st
     return method.upper(), target, headers, body
 
 
-def _response(status: int, payload: dict[str, Any]) -> bytes:
-    body = json.dumps(payload, separators=(",", ":")).encode() + b"\n"
+def http_response(status: int, payload: Any, content_type: str = "application/json") -> bytes:
+    """One HTTP/1.1 response: `payload` as JSON, or raw bytes, or (None) no body."""
+    if payload is None:
+        body = b""
+    elif isinstance(payload, bytes):
+        body = payload
+    else:
+        body = json.dumps(payload, separators=(",", ":")).encode() + b"\n"
     head = (
         f"HTTP/1.1 {status} {_REASONS.get(status, 'Error')}\r\n"
-        "Content-Type: application/json\r\n"
+        f"Content-Type: {content_type}\r\n"
         f"Content-Length: {len(body)}\r\n"
         "Connection: close\r\n\r\n"
     )

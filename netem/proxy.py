@@ -129,6 +129,7 @@ class DirectionStats:
         self.corrupted = 0
         self.queue_depth = 0  # copies scheduled and not yet sent
         self.delay_bins = [0] * len(DELAY_BIN_EDGES_MS)
+        self.delay_sum_ms = 0.0  # of every copy sent: the Prometheus histogram's sum
         self._delay_ms = np.zeros(RECENT_SAMPLES)
         self._lateness_ms = np.zeros(RECENT_SAMPLES)
         self._samples = 0
@@ -146,6 +147,7 @@ class DirectionStats:
         self._delay_ms[i] = delay_ms
         self._lateness_ms[i] = lateness_ms
         self._samples += 1
+        self.delay_sum_ms += delay_ms
         self._max_lateness_ms = max(self._max_lateness_ms, lateness_ms)
         # Bins: linear search is fine, the edges are few and most delays land early.
         b = 0
@@ -173,6 +175,7 @@ class DirectionStats:
                     "edges": list(DELAY_BIN_EDGES_MS),
                     "counts": list(self.delay_bins),
                 },
+                "delay_sum_ms": self.delay_sum_ms,
                 "max_lateness_ms": self._max_lateness_ms,
             }
         out["delay_ms"] = _percentiles(delays)

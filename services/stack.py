@@ -87,7 +87,7 @@ async def _serve_link(args, config: Config, up, down, token: str | None = None) 
     server = None
     try:
         if args.control is not None:
-            server = ControlServer(proxy, args.control, token)
+            server = ControlServer(proxy, args.control, token, name=args.link)
             await server.start()
         control = f" control={server.bound_address}" if server else ""
         print(

@@ -1,0 +1,190 @@
+"""Prometheus metrics of the proxies, and a minimal `/metrics` server for any collector.
+
+The metrics are read from the proxies' own counters at scrape time (a custom collector),
+so a scrape and `GET /stats` taken together report the same numbers. Names follow the
+Prometheus conventions: base units (seconds), `_total` counters, a histogram in seconds.
+
+    wiremote_proxy_received_datagrams_total{proxy,direction}
+    wiremote_proxy_datagrams_total{proxy,direction,outcome}
+        outcome: forwarded (copies sent, duplicates included), duplicated, corrupted,
+        reordered, and each drop reason: lost (the profile's loss), dropped_limit (queue
+        limit), socket_overflow (send buffer full), and dropped_<reason> for the others
+        (oversize, send_error, upstream_unreachable, ...). They are not exclusive: a
+        duplicated or corrupted copy is also forwarded.
+    wiremote_proxy_delay_seconds{proxy,direction}     histogram of the realised delay
+    wiremote_proxy_queue_depth{proxy,direction}       copies scheduled and not yet sent
+    wiremote_proxy_release_lateness_max_seconds{proxy,direction}
+    wiremote_proxy_mappings{proxy}                    client mappings open
+    wiremote_proxy_release_errors_total{proxy}
+
+The delay histogram's buckets are the proxy's fixed bins (`DELAY_BIN_EDGES_MS`): a bin
+holds delays in [edge, next edge), so a delay exactly on an edge counts in the bucket
+above it, where Prometheus's `le` would put it below; with delays measured in
+nanoseconds the difference is immaterial.
+
+prometheus-client is optional (`pip install wiremote[metrics]`): `available()` says
+whether it is installed, and nothing here imports it before it is needed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib.util
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+from netem.proxy import DELAY_BIN_EDGES_MS, Address, UdpProxy
+
+log = logging.getLogger(__name__)
+
+MISSING = "prometheus-client is not installed (pip install 'wiremote[metrics]')"
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"  # Prometheus's text exposition format
+
+# Drop reasons under the names the outcome label gives them; the others become dropped_<reason>.
+OUTCOME_OF_DROP = {"loss": "lost", "limit": "dropped_limit", "send_buffer_full": "socket_overflow"}
+
+
+def available() -> bool:
+    """Whether prometheus-client can be imported."""
+    return importlib.util.find_spec("prometheus_client") is not None
+
+
+def exposition(collect: Callable[[], Iterable[Any]]) -> bytes:
+    """The text exposition of the metric families that `collect()` yields."""
+    from prometheus_client import CollectorRegistry, generate_latest
+
+    class _Collector:
+        def collect(self) -> Iterable[Any]:
+            return collect()
+
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Collector())  # type: ignore[arg-type]  # any object with collect() will do
+    data: bytes = generate_latest(registry)
+    return data
+
+
+def proxy_families(proxies: dict[str, UdpProxy]) -> Iterator[Any]:
+    """The metric families of every proxy in `proxies` (by name), read from its statistics."""
+    from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+
+    labels = ["proxy", "direction"]
+    received = CounterMetricFamily(
+        "wiremote_proxy_received_datagrams", "Datagrams that reached the proxy, per direction", labels=labels
+    )
+    outcomes = CounterMetricFamily(
+        "wiremote_proxy_datagrams",
+        "Datagrams per outcome (not exclusive: duplicated and corrupted copies are also forwarded)",
+        labels=[*labels, "outcome"],
+    )
+    delay = HistogramMetricFamily(
+        "wiremote_proxy_delay_seconds", "Realised delay of each copy sent (release - arrival)", labels=labels
+    )
+    depth = GaugeMetricFamily(
+        "wiremote_proxy_queue_depth", "Copies scheduled and not yet sent", labels=labels
+    )
+    lateness = GaugeMetricFamily(
+        "wiremote_proxy_release_lateness_max_seconds",
+        "Largest lateness of a release after its due time",
+        labels=labels,
+    )
+    mappings = GaugeMetricFamily("wiremote_proxy_mappings", "Client mappings open", labels=["proxy"])
+    errors = CounterMetricFamily(
+        "wiremote_proxy_release_errors", "Errors of the release thread", labels=["proxy"]
+    )
+    for name, proxy in sorted(proxies.items()):
+        stats = proxy.stats()
+        mappings.add_metric([name], stats["mappings"])
+        errors.add_metric([name], stats["release_errors"])
+        for direction in ("up", "down"):
+            s = stats[direction]
+            key = [name, direction]
+            received.add_metric(key, s["received"])
+            for outcome, value in (
+                ("forwarded", s["sent"]),
+                ("duplicated", s["duplicated"]),
+                ("corrupted", s["corrupted"]),
+                ("reordered", s["reordered"]),
+            ):
+                outcomes.add_metric([*key, outcome], value)
+            for reason, value in sorted(s["dropped"].items()):
+                outcomes.add_metric([*key, OUTCOME_OF_DROP.get(reason, f"dropped_{reason}")], value)
+            depth.add_metric(key, s["queue_depth"])
+            lateness.add_metric(key, s["lateness_ms"]["max"] / 1e3)
+            counts = s["delay_histogram_ms"]["counts"]
+            buckets, total = [], 0
+            for upper_ms, count in zip(DELAY_BIN_EDGES_MS[1:], counts, strict=False):
+                total += count
+                buckets.append((_le(upper_ms / 1e3), total))
+            buckets.append(("+Inf", sum(counts)))
+            delay.add_metric(key, buckets, sum_value=s["delay_sum_ms"] / 1e3)
+    yield from (received, outcomes, delay, depth, lateness, mappings, errors)
+
+
+def _le(upper_s: float) -> str:
+    return repr(float(upper_s))
+
+
+class MetricsServer:
+    """`GET /metrics` (and nothing else) over HTTP/1.1 on asyncio streams, one request per connection.
+
+    `render()` returns the exposition; it runs on the event loop thread. Requests are read with
+    the control API's bounds (`netem.control.read_request`), so a bad one gets a 4xx.
+    """
+
+    def __init__(self, address: Address, render: Callable[[], bytes]):
+        self.address = address
+        self.render = render
+        self.scrapes = 0
+        self._server: asyncio.Server | None = None
+
+    @property
+    def bound_address(self) -> Address:
+        """The address the server listens on (its port when 0 was asked)."""
+        if self._server is None:
+            raise RuntimeError("the metrics server is not started")
+        host, port = self._server.sockets[0].getsockname()[:2]
+        return Address(host, port)
+
+    async def start(self) -> None:
+        """Listen on `address`."""
+        from netem.control import MAX_HEADER_BYTES
+
+        self._server = await asyncio.start_server(
+            self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
+        )
+
+    async def stop(self) -> None:
+        """Stop listening."""
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        from netem.control import REQUEST_TIMEOUT_S, HttpError, http_response, read_request
+
+        try:
+            try:
+                method, path, _, _ = await asyncio.wait_for(read_request(reader), REQUEST_TIMEOUT_S)
+                if path.split("?", 1)[0] != "/metrics":
+                    raise HttpError(404, "only /metrics here")
+                if method != "GET":
+                    raise HttpError(405, "use GET")
+                self.scrapes += 1
+                data = http_response(200, self.render(), CONTENT_TYPE)
+            except HttpError as exc:
+                data = http_response(exc.status, {"error": str(exc)})
+            except TimeoutError:
+                data = http_response(408, {"error": "request not complete in time"})
+            except Exception as exc:  # a bug must not stop the service
+                log.error("metrics request failed: %s: %s", type(exc).__name__, exc)
+                data = http_response(500, {"error": f"internal error: {type(exc).__name__}"})
+            writer.write(data)
+            await writer.drain()
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                await writer.wait_closed()
