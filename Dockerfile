@@ -7,7 +7,7 @@ ARG BASE=python:3.11-slim
 FROM ${BASE}
 COPY wheels/ /tmp/wheels/
 RUN python3 -m venv /opt/wiremote \
-    && /opt/wiremote/bin/python -m pip install --no-index --find-links /tmp/wheels --no-cache-dir wiremote \
+    && /opt/wiremote/bin/python -m pip install --no-index --find-links /tmp/wheels --no-cache-dir 'wiremote[metrics]' \
     && rm -rf /tmp/wheels
 ENV PATH=/opt/wiremote/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1
 WORKDIR /runs

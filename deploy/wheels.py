@@ -23,7 +23,9 @@ GLIBC = "2_36"  # bookworm's; pip also accepts every older manylinux tag
 
 def requirements() -> list[str]:
     with open(ROOT / "pyproject.toml", "rb") as f:
-        return tomllib.load(f)["project"]["dependencies"]
+        project = tomllib.load(f)["project"]
+    # The image serves /metrics (the `metrics` extra) as well as running the nodes.
+    return [*project["dependencies"], *project["optional-dependencies"]["metrics"]]
 
 
 def build(out: Path) -> None:

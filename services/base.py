@@ -133,6 +133,7 @@ class Service:
     """A node on a UDP socket. Subclasses say how timers fire (`on_timer`)."""
 
     name = "node"
+    metrics = None  # a ServiceMetrics with --metrics (services.metrics)
 
     def __init__(
         self,
@@ -202,6 +203,8 @@ class Service:
         if self._transport is not None:
             self._transport.close()
         self.write_stats()
+        if self.metrics is not None and self.logs.directory is not None:  # the run's last values
+            (self.logs.directory / f"{self.name}.metrics.prom").write_bytes(self.metrics.render())
         self.logs.close()
 
     async def _flush_periodically(self) -> None:
@@ -262,6 +265,8 @@ class Service:
         events = self.node.take_events()
         for event in events:
             self.logs.event(event)
+        if self.metrics is not None:
+            self.metrics.observe(events)
         return events
 
     def send(self, peer: str, message, now_ns: int) -> None:
@@ -401,6 +406,14 @@ def add_service_options(parser: argparse.ArgumentParser, peers: tuple[str, ...])
         "--insecure", action="store_true", help="run without a key (a published key: authenticates nothing)"
     )
     parser.add_argument(
+        "--metrics",
+        type=address,
+        default=None,
+        metavar="H:P",
+        help="serve Prometheus metrics at http://H:P/metrics (\":9100\" is 127.0.0.1:9100; read-only, "
+        "no token); needs prometheus-client (pip install 'wiremote[metrics]')",
+    )
+    parser.add_argument(
         "--epoch",
         type=int,
         default=None,
@@ -419,6 +432,13 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
     except KeyMissing as e:
         print(f"wiremote {name}: refusing to start: {e}", file=sys.stderr)
         return EXIT_USAGE
+    metrics_at = getattr(args, "metrics", None)
+    if metrics_at is not None:
+        from netem.metrics import MISSING, available
+
+        if not available():
+            print(f"wiremote {name}: --metrics: {MISSING}", file=sys.stderr)
+            return EXIT_USAGE
     clock = ServiceClock(ClockSpec(config[f"clocks.{name}.offset_s"], config[f"clocks.{name}.drift_ppm"]))
     logs = RunLogs(Path(args.out) if args.out else None, name)
     epoch = args.epoch if args.epoch is not None else time.time_ns()  # only has to grow across restarts
@@ -427,10 +447,21 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
         service = make(Codec(name, key, epoch), clock, logs)
         service.codec.clocks = service.node.peer_clocks  # staleness against the node's own estimates
         await service.start()
-        print(service.ready_line(), flush=True)
+        server = None
+        if metrics_at is not None:
+            from netem.metrics import MetricsServer
+            from services.metrics import ServiceMetrics
+
+            service.metrics = ServiceMetrics(service)
+            server = MetricsServer(metrics_at, service.metrics.render)
+            await server.start()
+        ready = service.ready_line() + ("" if server is None else f" metrics={server.bound_address}")
+        print(ready, flush=True)
         try:
             await service.run_until_stopped(args.duration)
         finally:
+            if server is not None:
+                await server.stop()
             await service.stop()
         return 0
 

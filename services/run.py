@@ -84,8 +84,18 @@ class System:
 
     mode = "realtime"  # as run.json and the summary name it
 
-    def __init__(self, config: Config, out: Path, key: str | None = None, extra: dict | None = None):
+    def __init__(
+        self,
+        config: Config,
+        out: Path,
+        key: str | None = None,
+        extra: dict | None = None,
+        metrics_base_port: int | None = None,
+    ):
         self.config = config
+        # /metrics of each node and proxy: consecutive ports from this one (0: any free ones)
+        self.metrics_base_port = metrics_base_port
+        self.metrics: dict[str, str] = {}  # process name -> its /metrics URL
         self.out = Path(out)
         self.key = key or secrets.token_hex(32)
         # The proxies' control API token: fresh for each run, in a file only the user can read.
@@ -129,6 +139,19 @@ class System:
             return f"127.0.0.1:{p[name]}"
 
         c = self.config
+        metered = {}  # process -> the extra arguments that serve its /metrics
+        if self.metrics_base_port is not None:
+            names = (*NODES, *PROXY_OF.values())
+            base = self.metrics_base_port
+            ports = free_ports(len(names)) if base == 0 else range(base, base + len(names))
+            for name, port in zip(names, ports, strict=False):
+                self.metrics[name] = f"http://127.0.0.1:{port}/metrics"
+                # A proxy serves /metrics on its control port (with the run's token); a node on --metrics.
+                metered[name] = [
+                    "--control" if name in PROXY_OF.values() else "--metrics", f"127.0.0.1:{port}"
+                ]
+            for link, proxy in PROXY_OF.items():
+                metered[proxy] += ["--name", link]
         for link, proxy in PROXY_OF.items():
             _, receiver = ENDPOINTS[link]
             self._spawn(
@@ -136,19 +159,24 @@ class System:
                 ["proxy", "--listen", at(proxy), "--upstream", at(receiver),
                  "--netem", c.link(link), "--netem-down", c.link(REVERSE_OF[link]),
                  "--seed", str(proxy_seed(c["seed"], link)),
-                 "--control-token-file", str(self.control_token_file)],
+                 "--control-token-file", str(self.control_token_file), *metered.get(proxy, [])],
             )  # fmt: skip
         common = ["--config", str(config_file), "--out", str(self.out)]
-        self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth")])
+        self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth"),
+                              *metered.get("robot", [])])  # fmt: skip
         self._spawn("controller", ["controller", *common, "--listen", at("controller"),
-                                   "--robot", at(PROXY_OF[WIRELESS_LINK])])  # fmt: skip
+                                   "--robot", at(PROXY_OF[WIRELESS_LINK]),
+                                   *metered.get("controller", [])])  # fmt: skip
         self._spawn("camera", ["camera", *common, "--listen", at("camera"), "--truth", at("truth"),
-                               "--controller", at(PROXY_OF[LINK_OF["camera", "controller"]])])  # fmt: skip
+                               "--controller", at(PROXY_OF[LINK_OF["camera", "controller"]]),
+                               *metered.get("camera", [])])  # fmt: skip
         self._wait_ready()
         self.go_ns = time.monotonic_ns()
+        facts = {"metrics": self.metrics} if self.metrics else {}
         write_facts(
-            self.out, fresh=True, mode=self.mode, go_ns=self.go_ns, ports=self.ports, pids=self.pids()
-        )
+            self.out, fresh=True, mode=self.mode, go_ns=self.go_ns, ports=self.ports, pids=self.pids(),
+            **facts,
+        )  # fmt: skip
 
     def pids(self) -> dict[str, int]:
         return {name: proc.pid for name, proc in self.procs.items()}
@@ -209,7 +237,7 @@ def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s:
     return summarise(read_run(out, config))
 
 
-def run(config: Config, out: str | None, as_json: bool) -> int:
+def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None) -> int:
     """The `wiremote run` command: start, wait --duration (or a signal), stop, report."""
     from wiremote.analysis.summary import format_table
 
@@ -218,7 +246,7 @@ def run(config: Config, out: str | None, as_json: bool) -> int:
     key_file = os.environ.get("WIREMOTE_KEY_FILE")
     if key_file:
         key = Path(key_file).read_text().strip()
-    system = System(config, directory, key)
+    system = System(config, directory, key, metrics_base_port=metrics_base_port)
     wall_start = time.perf_counter()
     interrupted = []
 
@@ -232,6 +260,8 @@ def run(config: Config, out: str | None, as_json: bool) -> int:
         except RunError as e:
             print(f"wiremote run: {e}", file=sys.stderr)
             return 1
+        for name, url in system.metrics.items():  # stderr: --json keeps stdout to one object
+            print(f"metrics {name:<26} {url}", file=sys.stderr)
         end = time.monotonic() + config["duration_s"]
         while not interrupted and time.monotonic() < end:
             failed = [n for n, p in system.procs.items() if p.poll() is not None]

@@ -7,6 +7,7 @@ import json
 import sys
 import time
 
+from netem.cli import bounded_int
 from netem.cli import register as register_netem_commands
 from wiremote.config.schema import Config, ConfigError, default_toml, resolve
 
@@ -65,7 +66,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from services.run import run
 
-    return run(load_config(args), args.out, args.json)
+    metrics_base_port = getattr(args, "metrics_base_port", None)
+    if metrics_base_port is not None:
+        from netem.metrics import MISSING, available
+
+        if not available():
+            print(f"wiremote run: --metrics-base-port: {MISSING}", file=sys.stderr)
+            return EXIT_USAGE
+    return run(load_config(args), args.out, args.json, metrics_base_port)
 
 
 def _with_config(main):
@@ -90,6 +98,15 @@ def _register_services(subparsers) -> None:
         "WIREMOTE_KEY or WIREMOTE_KEY_FILE is set. Ctrl-C or SIGTERM stop everything cleanly.",
     )
     add_run_options(run)
+    run.add_argument(
+        "--metrics-base-port",
+        type=bounded_int(0, 65535 - 4),
+        default=None,
+        metavar="PORT",
+        help="serve Prometheus /metrics on 127.0.0.1: camera, controller, robot, then the two proxies "
+        "(on their control port, with the run's control.token) on PORT..PORT+4; 0: any free ports. "
+        "Each URL is printed on stderr and recorded in run.json",
+    )
     run.set_defaults(func=cmd_run)
     for module in (camera, controller, robot, stack, soak):
         module.register(subparsers, add_run_options)
