@@ -44,7 +44,8 @@ services:
   robot:
     <<: *service
     command: [robot, --config, /etc/wiremote/config.toml, --out, "/runs/${WIREMOTE_RUN:-default}",
-              --duration, "${WIREMOTE_UPTIME:-45}", --listen, "0.0.0.0:9003", --truth, "camera:9102"]
+              --duration, "${WIREMOTE_UPTIME:-45}", --listen, "0.0.0.0:9003", --truth, "camera:9102",
+              --metrics, "0.0.0.0:9100"]
 
   link-controller-robot:
     <<: *service
@@ -62,7 +63,7 @@ services:
     <<: *service
     command: [controller, --config, /etc/wiremote/config.toml, --out, "/runs/${WIREMOTE_RUN:-default}",
               --duration, "${WIREMOTE_UPTIME:-45}", --listen, "0.0.0.0:9001",
-              --robot, "link-controller-robot:9011"]
+              --robot, "link-controller-robot:9011", --metrics, "0.0.0.0:9100"]
     depends_on: [link-controller-robot]
 
   link-camera-controller:
@@ -81,7 +82,7 @@ services:
     <<: *service
     command: [camera, --config, /etc/wiremote/config.toml, --out, "/runs/${WIREMOTE_RUN:-default}",
               --duration, "${WIREMOTE_UPTIME:-45}", --listen, "0.0.0.0:9002", --truth, "0.0.0.0:9102",
-              --controller, "link-camera-controller:9010"]
+              --controller, "link-camera-controller:9010", --metrics, "0.0.0.0:9100"]
     depends_on: [link-camera-controller]
 
   # Waits for the three nodes to stop, then writes /runs/$WIREMOTE_RUN/result.json and prints it.
