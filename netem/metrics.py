@@ -60,7 +60,7 @@ def exposition(collect: Callable[[], Iterable[Any]]) -> bytes:
             return collect()
 
     registry = CollectorRegistry(auto_describe=False)
-    registry.register(_Collector())  # type: ignore[arg-type]  # any object with collect() will do
+    registry.register(_Collector())
     data: bytes = generate_latest(registry)
     return data
 
