@@ -34,7 +34,8 @@ _RATE_UNITS_BIT_S = {
 _NUMBER = re.compile(r"^([+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(.*)$", re.ASCII)  # ASCII digits only
 
 # Bounds no real experiment reaches and the models below handle without overflow: a time of at most
-# an hour, a rate between 1 bit/s and 1 Tbit/s, an integer (limit, gap, sizes) below 2**62, a seed below 2**63.
+# an hour, a rate between 1 bit/s and 1 Tbit/s, an integer (limit, gap, sizes) below 2**62, a seed
+# below 2**63.
 MAX_TIME_MS = 3_600_000.0
 MIN_RATE_BIT_S = 1.0
 MAX_RATE_BIT_S = 1e12
