@@ -289,6 +289,7 @@ def _json_field(body: bytes, name: str) -> str:
 
 
 async def read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
+    """One HTTP/1.1 request: (method, path, lower-cased headers, body), every part bounded in size."""
     try:
         head = await reader.readuntil(b"\r\n\r\n")
     except asyncio.LimitOverrunError:
