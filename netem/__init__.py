@@ -7,7 +7,7 @@ package imports nothing of wiremote's. Semantics: netem/SEMANTICS.md.
 """
 
 from netem.distributions import empirical_from_samples
-from netem.model import LinkModel, LinkStats, Release, Verdict
+from netem.model import LinkModel, LinkStats, Release, SharedServer, Verdict
 from netem.profile import (
     FourState,
     GilbertElliott,
@@ -33,6 +33,7 @@ __all__ = [
     "Rate",
     "Release",
     "Service",
+    "SharedServer",
     "Slot",
     "Trace",
     "TraceError",

@@ -227,13 +227,39 @@ class _TraceReplay:
         return self.delay_ms[max(i, 0)]
 
 
+class SharedServer:
+    """The FIFO server of a link's `service` stage, which the models holding it share: a
+    half-duplex medium where both directions queue for the same airtime.
+
+    Each model draws its own packets' service times (from its own profile's `service`);
+    the server only keeps when it is next free, so a packet waits behind every packet
+    either direction put into service before it. A model made without one has its own.
+    """
+
+    __slots__ = ("free_ns",)
+
+    def __init__(self) -> None:
+        self.free_ns = -(2**62)  # never busy yet
+
+    def serve(self, now_ns: int, service_ns: int) -> int:
+        """Take the server for `service_ns` from `now_ns` or from when it is free, whichever is
+        later; return when this packet's service ends."""
+        done_ns = max(now_ns, self.free_ns) + service_ns
+        self.free_ns = done_ns
+        return done_ns
+
+
 class LinkModel:
     """One direction of a link under a netem profile: `submit` says what becomes of each packet.
 
-    Its generator is `rng`, or one seeded by the profile's `seed`, or seed 0.
+    Its generator is `rng`, or one seeded by the profile's `seed`, or seed 0. `server` is
+    the `service` stage's server; pass the same `SharedServer` to both directions' models
+    for a shared medium (netem/SEMANTICS.md).
     """
 
-    def __init__(self, profile: Profile, rng: np.random.Generator | None = None) -> None:
+    def __init__(
+        self, profile: Profile, rng: np.random.Generator | None = None, server: SharedServer | None = None
+    ) -> None:
         if profile.seed is not None:
             rng = np.random.default_rng(profile.seed)
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -242,7 +268,7 @@ class LinkModel:
         self._origin_ns: int | None = None
         self._queue: list[int] = []  # release times of accepted copies (heap)
         self._max_release_ns = -(2**62)
-        self._service_free_ns = -(2**62)
+        self.server = server if server is not None else SharedServer()
         self._service_index = 0
         self._reorder_counter = 0
         self._slot_next_ns = 0
@@ -398,8 +424,7 @@ class LinkModel:
                 assert times is not None  # set with a service trace
                 s_ms = times[self._service_index % len(times)]
                 self._service_index += 1
-            t = max(t, self._service_free_ns) + int(s_ms * 1e6)
-            self._service_free_ns = t
+            t = self.server.serve(t, int(s_ms * 1e6))
         if self._trace is not None:
             assert self._origin_ns is not None  # set by the first submit
             d_ms = self._trace.delay_ms_at((now_ns - self._origin_ns) / 1e9)

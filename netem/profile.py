@@ -651,3 +651,25 @@ def render_profile(p: Profile) -> str:
 
 
 PROFILE_FIELDS = tuple(f.name for f in fields(Profile))
+
+_DEFAULTS = {f.name: f.default for f in fields(Profile)}
+
+# What `propagation` keeps and what it leaves out (netem/SEMANTICS.md, "The reverse of a link").
+QUEUE_FIELDS = ("limit_packets", "rate", "service", "slot")
+PROPAGATION_DROPS = (*QUEUE_FIELDS, "seed")
+
+
+def propagation(profile: Profile, *, keep_service: bool = False) -> Profile:
+    """The propagation part of a profile: what every packet meets on the path, whatever the
+    load, without the queue that makes it wait behind other packets.
+
+    Kept: delay, jitter, distribution, delay correlation, `trace`, loss (with `ecn`),
+    duplicate, corrupt, reorder (with `gap`) and `order`. Left out: the queue (`rate`,
+    `service`, `limit`, `slot`) and `seed`, so a direction built from it draws from its
+    own stream instead of repeating the other direction's draws. `keep_service` keeps
+    the `service` law too: a shared medium's server, which both directions occupy.
+    """
+    dropped = {name: _DEFAULTS[name] for name in PROPAGATION_DROPS}
+    if keep_service:
+        del dropped["service"]
+    return replace(profile, **dropped)

@@ -263,7 +263,9 @@ def test_acp_objective_peak_targets_period_plus_delay():
 @pytest.mark.parametrize("name", ["fixed", "optimal", "acp"])
 def test_in_the_simulator(name):
     # The whole system: the controller's stage stream over a D/M/1 wireless hop;
-    # echoes ride the robot's status stream back over a light link.
+    # echoes ride the robot's status stream back over a light link. That link is given:
+    # the reverse would copy no queue from the forward profile, but an ideal reverse
+    # against an 8 ms queue skews the clock sync (acp: 32.0 ms instead of 30.0).
     c = resolve(
         overrides=[
             f'sender.strategy="{name}"',

@@ -35,7 +35,9 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
     )
     parser.add_argument(
-        "--print-config", action="store_true", help="print every key with its default and exit"
+        "--print-config",
+        action="store_true",
+        help="print every key as resolved from --config/--set (the defaults without them), and exit",
     )
 
 
@@ -125,10 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if getattr(args, "print_config", False):
-        print(default_toml(), end="")
-        return 0
     try:
+        if getattr(args, "print_config", False):
+            # as resolved from --config/--set: the reverse links show what they copy
+            print(default_toml(load_config(args)), end="")
+            return 0
         return args.func(args)
     except ConfigError as e:
         print(f"wiremote: config: {e}", file=sys.stderr)

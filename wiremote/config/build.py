@@ -12,7 +12,7 @@ from functools import partial
 
 import numpy as np
 
-from netem import LinkModel, parse_profile
+from netem import LinkModel, SharedServer, parse_profile
 from wiremote.config.schema import Config, ConfigError
 from wiremote.model.control import ControlGains
 from wiremote.model.kinematics import RobotParams
@@ -26,7 +26,7 @@ from wiremote.nodes.cuts import Placement
 from wiremote.nodes.node import CameraParams, DelayPredictor, LearnerParams, SyncParams
 from wiremote.nodes.robot import RobotNode
 from wiremote.nodes.strategies import SendStrategy, make_strategy
-from wiremote.topology import LINKS
+from wiremote.topology import FORWARD_LINKS, LINKS, REVERSE_OF
 
 # Independent random streams per purpose, all from the run's seed.
 STREAMS = ("world", "camera", *LINKS)
@@ -136,13 +136,26 @@ def world(c: Config, rng: np.random.Generator, start_ns: int = 0) -> World:
     return World(robot_params(c), path(c).start_pose(), slip, start_ns)
 
 
+def servers(c: Config) -> dict[str, SharedServer | None]:
+    """Per link direction, the server its `service` stage shares with its reverse
+    (`links.<forward>_medium = "shared"`), or None for a server of its own."""
+    out: dict[str, SharedServer | None] = dict.fromkeys(LINKS)
+    for forward in FORWARD_LINKS:
+        if c[f"links.{forward}_medium"] == "shared":
+            out[forward] = out[REVERSE_OF[forward]] = SharedServer()
+    return out
+
+
 def link_models(c: Config, streams: dict[str, np.random.Generator]) -> dict[str, LinkModel]:
-    return {name: link_model(c, name, streams[name]) for name in LINKS}
+    shared = servers(c)
+    return {name: link_model(c, name, streams[name], shared[name]) for name in LINKS}
 
 
-def link_model(c: Config, name: str, rng: np.random.Generator) -> LinkModel:
-    """The model of one link direction, from `links.<name>`."""
-    return LinkModel(parse_profile(c.link(name)), rng)
+def link_model(
+    c: Config, name: str, rng: np.random.Generator, server: SharedServer | None = None
+) -> LinkModel:
+    """The model of one link direction, from `links.<name>`, its service at `server` if given."""
+    return LinkModel(parse_profile(c.link(name)), rng, server)
 
 
 # What a build step can raise on a value that passed the per-key checks: a parameter

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from netem import ProfileError, parse_profile
-from wiremote.topology import FORWARD_OF
+from netem.profile import propagation, render_profile
+from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 
 class ConfigError(ValueError):
@@ -170,6 +171,26 @@ def points(value):
     return [[POINT(a), POINT(b)] for a, b in value]
 
 
+# A reverse link left empty: the forward profile's propagation, never its queue
+# (netem/SEMANTICS.md, "The reverse of a link"); the medium key says whether both
+# directions queue at one server.
+REVERSE_HELP = (
+    "reverse; empty: {forward}'s propagation (delay, jitter, distribution, trace, loss, duplicate, "
+    "corrupt, reorder, order), never its queue (rate, service, limit, slot) or seed; a shared medium "
+    "copies its service too"
+)
+
+
+def _reverse_help(forward: str) -> str:
+    return REVERSE_HELP.format(forward=forward)
+
+
+MEDIA = ("duplex", "shared")
+MEDIUM_HELP = (
+    "duplex: each direction of {forward} has its own server; shared: both directions queue at "
+    "one server (half duplex, as Wi-Fi shares airtime), each direction needs a service"
+)
+
 # The source study's evaluation: W = 14 mm, α = 271 mm/s, 10 ms period, 133 ms
 # camera→controller delay, its slip table, and a path that turns both ways.
 SCHEMA: dict[str, Key] = {
@@ -285,9 +306,13 @@ SCHEMA: dict[str, Key] = {
     "sender.acp.objective": Key("age", choice("age", "peak"), "ACP minimises average age or period+delay"),
     "sender.acp.min_epoch_ms": Key(100.0, number(1, MAX_PERIOD_MS), "shortest ACP control epoch (ms)"),
     "links.camera_controller": Key("delay 133ms", link_profile, "camera → controller (wired LAN)"),
-    "links.controller_camera": Key("", optional_link_profile, "reverse; empty: as camera_controller"),
+    "links.controller_camera": Key("", optional_link_profile, _reverse_help("camera_controller")),
     "links.controller_robot": Key("delay 3ms 1ms order fifo", link_profile, "controller → robot (wireless)"),
-    "links.robot_controller": Key("", optional_link_profile, "reverse; empty: as controller_robot"),
+    "links.robot_controller": Key("", optional_link_profile, _reverse_help("controller_robot")),
+    **{
+        f"links.{forward}_medium": Key("duplex", choice(*MEDIA), MEDIUM_HELP.format(forward=forward))
+        for forward in FORWARD_LINKS
+    },
     "sync.fast_interval_ms": Key(
         50.0, number(1, MAX_PERIOD_MS), "period of clock-sync exchanges while starting (ms)"
     ),
@@ -394,18 +419,18 @@ def resolve(
             values[key] = spec.check(value)
         except ValueError as e:
             raise ConfigError(key, str(e)) from None
-    # A link direction given alone also sets its reverse.
+    # A reverse direction given alone also sets its forward, with its propagation only.
     for reverse, forward in FORWARD_OF.items():
         key_r, key_f = f"links.{reverse}", f"links.{forward}"
-        if key_f in values and not values.get(key_r):
-            values[key_r] = values[key_f]
-        elif key_r in values and values[key_r] and key_f not in values:
-            values[key_f] = values[key_r]
+        if values.get(key_r) and key_f not in values:
+            shared = values.get(f"links.{forward}_medium") == "shared"
+            values[key_f] = _propagation_text(values[key_r], shared)
     resolved = {key: copy.deepcopy(spec.default) for key, spec in SCHEMA.items()}
     resolved.update(values)
     for reverse, forward in FORWARD_OF.items():
         if not resolved[f"links.{reverse}"]:
-            resolved[f"links.{reverse}"] = resolved[f"links.{forward}"]
+            shared = resolved[f"links.{forward}_medium"] == "shared"
+            resolved[f"links.{reverse}"] = _propagation_text(resolved[f"links.{forward}"], shared)
     _check_consistency(resolved)
     config = Config(resolved)
     # Last, build (without running) everything a run builds, so that whatever the
@@ -416,7 +441,22 @@ def resolve(
     return config
 
 
+def _propagation_text(profile_text: str, shared: bool) -> str:
+    """The profile a direction left empty takes from the other: its propagation, and its
+    service when both share one medium (a checked profile: it parses)."""
+    return render_profile(propagation(parse_profile(profile_text), keep_service=shared))
+
+
 def _check_consistency(v: dict[str, Any]) -> None:
+    for forward in FORWARD_LINKS:
+        if v[f"links.{forward}_medium"] == "shared":
+            for name in (forward, REVERSE_OF[forward]):
+                if parse_profile(v[f"links.{name}"]).service is None:
+                    raise ConfigError(
+                        f"links.{forward}_medium",
+                        f"expected a service on links.{name} for a shared medium (the server both "
+                        "directions queue at), e.g. service exp 2ms",
+                    )
     bins = len(v["slip.edges_mm_s"]) + 1
     for key in (
         "slip.world_mean_mm_s",
@@ -452,8 +492,10 @@ def _check_consistency(v: dict[str, Any]) -> None:
             )
 
 
-def default_toml() -> str:
-    """The full default configuration as TOML, with each key's help as a comment."""
+def default_toml(config: Config | None = None) -> str:
+    """The full configuration as TOML, with each key's help as a comment: the defaults, or the
+    values of `config` as resolved (reverse links included)."""
+    values = config.as_dict() if config is not None else {k: spec.default for k, spec in SCHEMA.items()}
     lines: list[str] = []
     table = None
     for key, spec in SCHEMA.items():
@@ -464,7 +506,7 @@ def default_toml() -> str:
             table = section
         bound = getattr(spec.check, "range", None)
         note = f"{spec.help}; {bound}" if bound else spec.help
-        lines.append(f"{leaf} = {_toml_value(spec.default)}  # {note}")
+        lines.append(f"{leaf} = {_toml_value(values[key])}  # {note}")
     return "\n".join(lines).lstrip() + "\n"
 
 
