@@ -12,6 +12,7 @@ import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
+from functools import cache
 from typing import Any
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal", "empirical")
@@ -39,6 +40,27 @@ MAX_TIME_MS = 3_600_000.0
 MIN_RATE_BIT_S = 1.0
 MAX_RATE_BIT_S = 1e12
 MAX_INT = 2**62
+
+# Named link profiles fitted to measured traces: `preset NAME` is `delay MEAN SD
+# distribution empirical netem/presets/NAME.txt` at the table's own mean and sd
+# (bench/fit_presets.py writes the tables; SEMANTICS.md, "Presets").
+PRESETS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "presets")
+PRESETS = ("moving-robot-wifi", "shipyard-6ghz")
+
+
+def preset_path(name: str) -> str:
+    """The quantile table shipped for preset `name`."""
+    return os.path.join(PRESETS_DIR, f"{name}.txt")
+
+
+@cache
+def preset_scale_ms(name: str) -> tuple[float, float]:
+    """(mean, sd) of preset `name`'s table, in ms: the `delay MEAN SD` that reproduces it."""
+    from netem.distributions import empirical_from_samples
+    from netem.traces import load_delay_series
+
+    shape = empirical_from_samples(load_delay_series(preset_path(name)).delay_ms)
+    return shape.mean_ms, shape.sd_ms
 
 
 class ProfileError(ValueError):
@@ -154,6 +176,7 @@ class Profile:
     service: Service | None = None
     order: str = "any"  # "any": netem's default, jitter may reorder; "fifo": arrival order kept
     seed: int | None = None
+    preset: str | None = None  # `preset NAME`: delay and distribution are the preset's
 
     @property
     def text(self) -> str:
@@ -300,6 +323,8 @@ def parse_profile(text: str, base_dir: str | None = None) -> Profile:
 
     def once(key: str, token: str) -> None:
         if key in seen:
+            if seen[key].lower() == "preset":
+                raise ProfileError(token, f"preset sets the delay and distribution; {key} given too")
             raise ProfileError(token, f"{key} given twice")
         seen[key] = token
         first_token[key] = token
@@ -381,6 +406,24 @@ def parse_profile(text: str, base_dir: str | None = None) -> Profile:
         elif kw == "seed":
             once("seed", word)
             f["seed"] = _parse_int(w.value(word), "seed")
+        elif kw == "preset":
+            once("preset", word)
+            name_token = w.value(word)
+            name = name_token.lower()
+            if name not in PRESETS:
+                raise ProfileError(name_token, "unknown preset (" + "|".join(PRESETS) + ")")
+            for key in ("delay", "distribution"):
+                if key in seen:
+                    raise ProfileError(seen[key], f"preset sets the delay and distribution; {key} given too")
+                once(key, word)
+            mean_ms, sd_ms = preset_scale_ms(name)
+            f.update(
+                preset=name,
+                delay_ms=mean_ms,
+                jitter_ms=sd_ms,
+                distribution="empirical",
+                distribution_path=preset_path(name),
+            )
         else:
             raise ProfileError(word, "unknown netem keyword")
 
@@ -571,13 +614,15 @@ def render_profile(p: Profile) -> str:
     out: list[str] = []
     if p.limit_packets != DEFAULT_LIMIT_PACKETS:
         out += ["limit", str(p.limit_packets)]
-    if p.delay_ms or p.jitter_ms or p.delay_correlation_pct:
+    if p.preset is not None:
+        out += ["preset", p.preset]  # its delay and distribution, by name (portable across installs)
+    elif p.delay_ms or p.jitter_ms or p.delay_correlation_pct:
         out += ["delay", _ms(p.delay_ms)]
         if p.jitter_ms or p.delay_correlation_pct:
             out.append(_ms(p.jitter_ms))
             if p.delay_correlation_pct:
                 out.append(_pct(p.delay_correlation_pct))
-    if p.distribution != "uniform":
+    if p.distribution != "uniform" and p.preset is None:
         out += ["distribution", p.distribution]
         if p.distribution_path is not None:
             out.append(p.distribution_path)
