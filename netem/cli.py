@@ -19,7 +19,7 @@ from types import FrameType
 from typing import Any, NoReturn
 
 from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
-from netem.profile import ProfileError, parse_profile
+from netem.profile import ProfileError, parse_profile, propagation
 from netem.proxy import MAX_UDP_PAYLOAD_BYTES, Address, ProxyConfig, UdpProxy
 from netem.scheduler import DEFAULT_SPIN_NS
 from netem.traces import TraceError, read_bounded_text
@@ -42,10 +42,12 @@ A userspace UDP impairment proxy with Linux netem's syntax.
 Clients send to --listen; each client source address gets its own socket
 towards --upstream (a NAT mapping), and the upstream's replies go back to that
 client. "up" is client -> upstream, impaired by --netem; "down" is upstream ->
-client, impaired by --netem-down, which defaults to the same profile as --netem
-(as for link profiles in the config: an unstated reverse direction takes the
-same profile; pass --netem-down "" for an unimpaired return path). Each
-direction is one link shared by all clients. Packets are released by a
+client, impaired by --netem-down, which defaults to the propagation of --netem
+(as for link profiles in the config: an unstated reverse direction takes its
+delay, jitter, distribution, trace, loss, duplicate, corrupt, reorder and order,
+never its queue: rate, service, limit, slot; pass --netem-down "" for an
+unimpaired return path). Each direction is one link shared by all clients;
+with --shared-medium both directions' `service` stages queue at one server. Packets are released by a
 dedicated thread that sleeps until shortly before each due time and spins the
 rest (--spin-us), so releases are precise to tens of microseconds.
 
@@ -171,7 +173,14 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
         "--netem-down",
         default=None,
         metavar="PROFILE",
-        help="profile of the down direction (upstream -> client); default: the same as --netem",
+        help="profile of the down direction (upstream -> client); default: the propagation of "
+        "--netem, never its queue (with --shared-medium, its service too)",
+    )
+    parser.add_argument(
+        "--shared-medium",
+        action="store_true",
+        help="a half-duplex medium: both directions queue at one server, each packet for its own "
+        "direction's `service` time (both profiles need a service)",
     )
     parser.add_argument(
         "--control",
@@ -328,7 +337,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
     """Raises ProfileError naming the token of a bad profile."""
     up = parse_profile(args.netem)
-    down = up if args.netem_down is None else parse_profile(args.netem_down)
+    if args.netem_down is None:
+        down = propagation(up, keep_service=args.shared_medium)
+    else:
+        down = parse_profile(args.netem_down)
     return ProxyConfig(
         listen=args.listen,
         upstream=args.upstream,
@@ -339,6 +351,7 @@ def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
         idle_timeout_s=args.idle_timeout,
         max_clients=args.max_clients,
         spin_ns=max(0, args.spin_us) * 1000,
+        shared_medium=args.shared_medium,
     )
 
 
@@ -351,6 +364,12 @@ def run_proxy_command(args: argparse.Namespace) -> int:
         which = "--netem" if _fails(args.netem) else "--netem-down"
         print(f"wiremote proxy: bad {which} profile: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if config.shared_medium:
+        for flag, profile in (("--netem", config.up_profile), ("--netem-down", config.down_profile)):
+            if profile.service is None:
+                print(f"wiremote proxy: --shared-medium needs a service in {flag} (the server "
+                      "both directions queue at), e.g. service exp 2ms", file=sys.stderr)  # fmt: skip
+                return EXIT_USAGE
     try:
         token = control_token(args.control, args.control_token_file)
     except (ValueError, TraceError) as exc:

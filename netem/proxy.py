@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from netem.model import LinkModel
+from netem.model import LinkModel, SharedServer
 from netem.profile import Profile, parse_profile
 from netem.scheduler import DEFAULT_SPIN_NS, DEFAULT_SWITCH_INTERVAL_S, ReleaseScheduler
 
@@ -95,6 +95,7 @@ class ProxyConfig:
     max_clients: int = 4096
     spin_ns: int = DEFAULT_SPIN_NS
     switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S  # None: leave the interpreter's
+    shared_medium: bool = False  # both directions' `service` stages queue at one server
 
 
 class RateLimitedLog:
@@ -220,6 +221,7 @@ class Link:
         rng: np.random.Generator,
         scheduler: ReleaseScheduler,
         events: RateLimitedLog,
+        server: SharedServer | None = None,
     ) -> None:
         self.name = name
         self.stats = DirectionStats()
@@ -228,7 +230,8 @@ class Link:
         self._arrival_seq = 0
         self._rng = rng
         self._profile = profile
-        self.model = LinkModel(profile, rng)
+        self.server = server  # the shared medium's server, or None for the model's own
+        self.model = LinkModel(profile, rng, server)
 
     @property
     def profile(self) -> Profile:
@@ -247,7 +250,7 @@ class Link:
         else:
             # (a model substituted in a test may have no set_profile: start afresh from the link's rng)
             self._rng = rng if rng is not None else self._rng
-            self.model = LinkModel(profile, self._rng)
+            self.model = LinkModel(profile, self._rng, self.server)
 
     def count_drop(self, reason: str) -> None:
         """Count a datagram dropped before the model saw it (oversize, too many clients, ...)."""
@@ -386,8 +389,10 @@ class UdpProxy:
         self.events = RateLimitedLog(log)
         self.scheduler = ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns)
         up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
-        self.up = Link("up", config.up_profile, up_rng, self.scheduler, self.events)
-        self.down = Link("down", config.down_profile, down_rng, self.scheduler, self.events)
+        # One process carries both directions, so a shared medium is one server object.
+        server = SharedServer() if config.shared_medium else None
+        self.up = Link("up", config.up_profile, up_rng, self.scheduler, self.events, server)
+        self.down = Link("down", config.down_profile, down_rng, self.scheduler, self.events, server)
         self.mappings: dict[Sockaddr, Mapping] = {}
         self.expired_mappings = 0
         self.evicted_mappings = 0  # closed to make room for a new client in a full table
@@ -558,6 +563,8 @@ class UdpProxy:
         up_rng, down_rng = (
             np.random.default_rng(s) for s in np.random.SeedSequence(self.config.seed).spawn(2)
         )
+        if self.config.shared_medium:
+            self.up.server = self.down.server = SharedServer()  # idle again, as at start
         self.up.set_profile(self.config.up_profile, up_rng)
         self.down.set_profile(self.config.down_profile, down_rng)
         self.scheduler.reset_errors()

@@ -136,7 +136,8 @@ class System:
                 ["proxy", "--listen", at(proxy), "--upstream", at(receiver),
                  "--netem", c.link(link), "--netem-down", c.link(REVERSE_OF[link]),
                  "--seed", str(proxy_seed(c["seed"], link)),
-                 "--control-token-file", str(self.control_token_file)],
+                 "--control-token-file", str(self.control_token_file),
+                 *(["--shared-medium"] if c[f"links.{link}_medium"] == "shared" else [])],
             )  # fmt: skip
         common = ["--config", str(config_file), "--out", str(self.out)]
         self._spawn("robot", ["robot", *common, "--listen", at("robot"), "--truth", at("truth")])

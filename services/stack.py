@@ -81,6 +81,7 @@ async def _serve_link(args, config: Config, up, down, token: str | None = None) 
             up_profile=up,
             down_profile=down,
             seed=proxy_seed(config["seed"], args.link),
+            shared_medium=config[f"links.{args.link}_medium"] == "shared",
         )
     )
     await proxy.start()

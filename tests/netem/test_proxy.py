@@ -451,3 +451,24 @@ def test_sigterm_exits_cleanly_with_a_summary():
     assert "Traceback" not in proxy.stderr
     assert "up: received 10, sent 10" in proxy.stderr
     assert "down: received 10, sent 10" in proxy.stderr
+
+
+@pytest.mark.parametrize("medium", ["duplex", "shared"])
+def test_a_shared_medium_queues_both_directions_at_one_server(medium):
+    # Five probes at once through `service const 20ms` each way. Duplex: the replies
+    # wait only for each other, the last back after 6 services (~120 ms). Shared: they
+    # also wait behind the five requests still at the one server: 10 services (~200 ms).
+    # (duplex: the down service given, as the default down copies no queue; shared: copied)
+    flags = ["--shared-medium"] if medium == "shared" else ["--netem-down", "service const 20ms"]
+    with (
+        Reflector() as upstream,
+        ProxyProcess(upstream.port, "--netem", "service const 20ms", *flags) as proxy,
+        contextlib.closing(client_socket()) as sock,
+    ):
+        _, _, rtt = run_probes(sock, proxy.port, 5, 10_000, wait_s=2.0)
+    assert len(rtt) == 5
+    last_ms = max(rtt.values()) / 1e6
+    if medium == "shared":
+        assert last_ms >= 199.0, last_ms
+    else:
+        assert 119.0 <= last_ms < 170.0, last_ms
