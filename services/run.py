@@ -36,6 +36,7 @@ from wiremote.analysis.summary import summarise
 from wiremote.config.schema import Config
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs import layout
+from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import read_run
 from wiremote.runs.writer import write_facts, write_result
 from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, WIRELESS_LINK, proxy_seed
@@ -228,13 +229,19 @@ class System:
 # --- metrics from the logs -------------------------------------------------------------------
 
 
-def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float, **facts) -> dict:
-    """The run's `--json` object from its logs alone, as `wiremote report` recomputes it.
+def realtime_summary(
+    config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float, mcap: bool = True, **facts
+) -> dict:
+    """The run's `--json` object from its logs alone, as `wiremote report` recomputes it; and
+    (unless not `mcap`) run.mcap from the same reading of the logs.
 
     The measured window [go_ns, end_ns] (host monotonic), the wall time and any other `facts`
     are recorded in run.json first, so that the reader finds what this summary used."""
     write_facts(out, go_ns=go_ns, end_ns=end_ns, wall_s=wall_s, **facts)
-    return summarise(read_run(out, config))
+    data = read_run(out, config)
+    if mcap:
+        write_mcap(data, Path(out) / layout.MCAP)
+    return summarise(data)
 
 
 def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None) -> int:

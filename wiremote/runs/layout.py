@@ -13,7 +13,8 @@ the tests take them from here. A run directory holds:
 - the datagrams: `links.csv` and `links.dropped.csv` from the simulator, `<node>.tx.csv` /
   `<node>.rx.csv` from the services (a restarted service's earlier files under
   `incarnations/<node>.<n>/`);
-- `result.json`: the run's summary, the `--json` object.
+- `result.json`: the run's summary, the `--json` object;
+- `run.mcap`: the run on Foxglove channels (wiremote.runs.mcap_log), written with the summary.
 
 A sweep directory holds `results.csv` (a row per run) and `sweep.json`.
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 CONFIG = "config.toml"
 RESULT = "result.json"
 RUN_FACTS = "run.json"
+MCAP = "run.mcap"
 GROUND_TRUTH = "ground_truth.csv"
 OLD_GROUND_TRUTH = "robot.ground_truth.csv"  # the services' name for it until the rename
 LINKS = "links.csv"

@@ -91,8 +91,9 @@ def write_result(directory: str | Path, summary: dict) -> None:
     (Path(directory) / layout.RESULT).write_text(json.dumps(summary, indent=2) + "\n")
 
 
-def write_sim_run(out: str | Path, result: SimResult, summary: dict) -> Path:
-    """A simulated run's directory: config, ground truth, events, datagrams, facts and summary."""
+def write_sim_run(out: str | Path, result: SimResult, summary: dict, mcap: bool = True) -> Path:
+    """A simulated run's directory: config, ground truth, events, datagrams, facts, summary and
+    (unless not `mcap`) run.mcap."""
     directory = Path(out)
     directory.mkdir(parents=True, exist_ok=True)
     (directory / layout.CONFIG).write_text(tomli_w.dumps(result.config.as_tree()))
@@ -113,4 +114,9 @@ def write_sim_run(out: str | Path, result: SimResult, summary: dict) -> Path:
                 log.write((name, reason, count))
     write_facts(directory, fresh=True, mode="sim", wall_s=result.wall_s)
     write_result(directory, summary)
+    if mcap:
+        from wiremote.runs.mcap_log import write_mcap
+        from wiremote.runs.reader import from_sim
+
+        write_mcap(from_sim(result), directory / layout.MCAP)
     return directory
