@@ -9,7 +9,7 @@ import time
 
 from netem.cli import bounded_int
 from netem.cli import register as register_netem_commands
-from wiremote.config.schema import Config, ConfigError, default_toml, resolve
+from wiremote.config.schema import Config, ConfigError, default_toml, json_schema, resolve
 
 EXIT_USAGE = 2
 
@@ -37,6 +37,14 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--print-config", action="store_true", help="print every key with its default and exit"
+    )
+    parser.add_argument(
+        "--format",
+        dest="config_format",
+        choices=("toml", "json-schema"),
+        default="toml",
+        help="with --print-config: the defaults as commented TOML (default), or a JSON Schema "
+        "(draft 2020-12) of a config file: every key's type, range, default and meaning",
     )
 
 
@@ -115,12 +123,24 @@ def _register_services(subparsers) -> None:
         parser.set_defaults(func=_with_config(parser.get_default("func")))
 
 
+def version() -> str:
+    """The installed package's version (pyproject.toml's, through the package metadata)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("wiremote")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wiremote",
         description="Where to place the control of a camera-observed robot reached over a wireless link: "
         "the networked prototype, its impairment proxy and a deterministic simulator.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sim = subparsers.add_parser(
         "sim",
@@ -143,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "print_config", False):
-        print(default_toml(), end="")
+        if args.config_format == "json-schema":
+            print(json.dumps(json_schema(), indent=2))
+        else:
+            print(default_toml(), end="")
         return 0
     try:
         return args.func(args)

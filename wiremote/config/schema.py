@@ -60,6 +60,12 @@ def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = F
         return int(value) if integer else float(value)
 
     check.range = bound  # type: ignore[attr-defined]
+    schema: dict[str, Any] = {"type": "integer" if integer else "number"}
+    if low != -math.inf:
+        schema["exclusiveMinimum" if low_open else "minimum"] = low
+    if high != math.inf:
+        schema["maximum"] = high
+    check.json = schema  # type: ignore[attr-defined]
     return check
 
 
@@ -69,6 +75,7 @@ def choice(*options):
             raise ValueError(f"expected one of {', '.join(map(str, options))}, got {value!r}")
         return value
 
+    check.json = {"enum": list(options)}  # type: ignore[attr-defined]
     return check
 
 
@@ -94,6 +101,10 @@ def numbers(length: int | None = None, item: Callable[[Any], Any] | None = None)
             raise ValueError(f"expected {length} numbers, got {len(value)}")
         return [item(v) for v in value]
 
+    schema: dict[str, Any] = {"type": "array", "items": getattr(item, "json", {})}
+    if length is not None:
+        schema["minItems"] = schema["maxItems"] = length
+    check.json = schema  # type: ignore[attr-defined]
     return check
 
 
@@ -152,6 +163,16 @@ def optional_link_profile(value):
     return value if value == "" else link_profile(value)
 
 
+# Each checker's JSON Schema (`json_schema()`); a netem profile is a string checked by netem's parser.
+text.json = {"type": "string"}  # type: ignore[attr-defined]
+boolean.json = {"type": "boolean"}  # type: ignore[attr-defined]
+architecture.json = {  # type: ignore[attr-defined]
+    "oneOf": [{"enum": ["controller", "robot"]}, {"type": "integer", "minimum": 0, "maximum": 5}]
+}
+link_profile.json = {"type": "string"}  # type: ignore[attr-defined]
+optional_link_profile.json = {"type": "string"}  # type: ignore[attr-defined]
+
+
 # Physical bounds of the numeric keys. Beyond them a value is not an experiment but an
 # overflow (1e308 mm paths sampled every millimetre, 1e300 s intervals converted to ns)
 # or a hang (a slip redrawn every 1e-300 s).
@@ -168,6 +189,12 @@ def points(value):
     if not isinstance(value, list) or not all(isinstance(p, list) and len(p) == 2 for p in value):
         raise ValueError("expected a list of [x_mm, y_mm] pairs")
     return [[POINT(a), POINT(b)] for a, b in value]
+
+
+points.json = {  # type: ignore[attr-defined]
+    "type": "array",
+    "items": {"type": "array", "items": POINT.json, "minItems": 2, "maxItems": 2},  # type: ignore[attr-defined]
+}
 
 
 # The source study's evaluation: W = 14 mm, α = 271 mm/s, 10 ms period, 133 ms
@@ -466,6 +493,31 @@ def default_toml() -> str:
         note = f"{spec.help}; {bound}" if bound else spec.help
         lines.append(f"{leaf} = {_toml_value(spec.default)}  # {note}")
     return "\n".join(lines).lstrip() + "\n"
+
+
+JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+
+
+def json_schema() -> dict:
+    """A JSON Schema (draft 2020-12) of a config file, generated from SCHEMA: every key with its
+    type, range, default and help, nested as the TOML tables are; unknown keys are refused."""
+
+    def table() -> dict:
+        return {"type": "object", "properties": {}, "additionalProperties": False}
+
+    root = {"$schema": JSON_SCHEMA_DIALECT, "title": "wiremote configuration", **table()}
+    for key, spec in SCHEMA.items():
+        node = root
+        *parents, leaf = key.split(".")
+        for name in parents:
+            node = node["properties"].setdefault(name, table())
+        bound = getattr(spec.check, "range", None)
+        node["properties"][leaf] = {
+            **copy.deepcopy(getattr(spec.check, "json", {})),
+            "default": copy.deepcopy(spec.default),
+            "description": f"{spec.help}; {bound}" if bound else spec.help,
+        }
+    return root
 
 
 def _toml_value(value) -> str:
