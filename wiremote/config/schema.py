@@ -193,7 +193,7 @@ def points(value):
 
 points.json = {  # type: ignore[attr-defined]
     "type": "array",
-    "items": {"type": "array", "items": POINT.json, "minItems": 2, "maxItems": 2},  # type: ignore[attr-defined]
+    "items": {"type": "array", "items": POINT.json, "minItems": 2, "maxItems": 2},
 }
 
 
