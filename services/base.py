@@ -85,11 +85,14 @@ class RunLogs:
         self.node = node
         self.lock = threading.Lock()
         self._logs: dict[str, CsvLog] = {}
+        self.live: Any = None  # a services.live.LiveView that also gets every row (--foxglove)
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
 
     def write(self, table: str, columns: tuple[str, ...], row, file_name: str | None = None) -> None:
         """One row of the node's table (`<node>.<table>.csv`, or `file_name` in the run directory)."""
+        if self.live is not None:
+            self.live.row(self.node, table, dict(zip(columns, row, strict=True)))
         if self.directory is None:
             return
         with self.lock:
@@ -419,6 +422,9 @@ def add_service_options(parser: argparse.ArgumentParser, peers: tuple[str, ...])
         default=None,
         help="this process's protocol epoch (default: the wall clock in ns)",
     )
+    from services.live import add_foxglove_option
+
+    add_foxglove_option(parser)
 
 
 def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int:
@@ -440,7 +446,19 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             print(f"wiremote {name}: --metrics: {MISSING}", file=sys.stderr)
             return EXIT_USAGE
     clock = ServiceClock(ClockSpec(config[f"clocks.{name}.offset_s"], config[f"clocks.{name}.drift_ppm"]))
+    live = None
+    if args.foxglove is not None:
+        from services.live import LiveView, LiveViewUnavailable
+
+        try:
+            live = LiveView(config, args.foxglove)
+        except LiveViewUnavailable as e:
+            print(f"wiremote {name}: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        where = f"ws://{args.foxglove.host}:{live.port}"
+        print(f"wiremote {name}: Foxglove live view on {where}", file=sys.stderr, flush=True)
     logs = RunLogs(Path(args.out) if args.out else None, name)
+    logs.live = live
     epoch = args.epoch if args.epoch is not None else time.time_ns()  # only has to grow across restarts
 
     async def serve() -> int:
@@ -463,6 +481,8 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             if server is not None:
                 await server.stop()
             await service.stop()
+            if logs.live is not None:
+                logs.live.close()
         return 0
 
     loop_factory = None  # asyncio.run's own loop

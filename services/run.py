@@ -244,11 +244,26 @@ def realtime_summary(
     return summarise(data)
 
 
-def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None) -> int:
-    """The `wiremote run` command: start, wait --duration (or a signal), stop, report."""
+def run(
+    config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None, foxglove=None
+) -> int:
+    """The `wiremote run` command: start, wait --duration (or a signal), stop, report; with
+    `foxglove` (an Address), the live view served there while the run goes (services.live)."""
     from wiremote.analysis.summary import format_table
 
     directory = Path(out) if out else default_out_dir(config)
+    feed = None
+    if foxglove is not None:
+        from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
+
+        try:
+            view = LiveView(config, foxglove)
+        except LiveViewUnavailable as e:
+            print(f"wiremote run: {e}", file=sys.stderr)
+            return 2
+        where = f"ws://{foxglove.host}:{view.port}"
+        print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
+        feed = DirectoryFeed(view, directory)
     key = os.environ.get("WIREMOTE_KEY")
     key_file = os.environ.get("WIREMOTE_KEY_FILE")
     if key_file:
@@ -275,9 +290,14 @@ def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int |
             if failed:
                 print(f"wiremote run: {', '.join(failed)} exited early; see {directory}", file=sys.stderr)
                 break
+            if feed is not None:
+                feed.poll()
             time.sleep(min(0.1, max(0.0, end - time.monotonic())))
     finally:
         system.stop()
+        if feed is not None:
+            feed.poll()
+            feed.view.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     facts = {"interrupted": True} if interrupted else {}

@@ -81,7 +81,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not available():
             print(f"wiremote run: --metrics-base-port: {MISSING}", file=sys.stderr)
             return EXIT_USAGE
-    return run(load_config(args), args.out, args.json, metrics_base_port)
+    return run(load_config(args), args.out, args.json, metrics_base_port, foxglove=args.foxglove)
 
 
 def _with_config(main):
@@ -95,6 +95,7 @@ def _with_config(main):
 
 def _register_services(subparsers) -> None:
     from services import camera, controller, robot, soak, stack
+    from services.live import add_foxglove_option
 
     run = subparsers.add_parser(
         "run",
@@ -115,6 +116,7 @@ def _register_services(subparsers) -> None:
         "(on their control port, with the run's control.token) on PORT..PORT+4; 0: any free ports. "
         "Each URL is printed on stderr and recorded in run.json",
     )
+    add_foxglove_option(run)
     run.set_defaults(func=cmd_run)
     for module in (camera, controller, robot, stack, soak):
         module.register(subparsers, add_run_options)
