@@ -61,6 +61,7 @@ from wiremote.analysis.summary import deviation_of, summarise
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
+from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import RunData, read_run
 from wiremote.runs.writer import write_facts, write_result
 from wiremote.topology import NODES, PROXY_OF, REVERSE_OF
@@ -284,6 +285,7 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
         boundaries.append((duration, proxy_stats()))
     write_facts(out, end_ns=system.end_ns, wall_s=time.perf_counter() - wall0)
     run = read_run(out, config)
+    write_mcap(run, out / layout.MCAP)
     run.summary, run.summary_source = summarise(run), "recomputed"
     write_result(out, run.summary)
     report = analyse(run, schedule, boundaries, memory)
