@@ -36,6 +36,7 @@ from wiremote.analysis.summary import summarise
 from wiremote.config.schema import Config
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs import layout
+from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import read_run
 from wiremote.runs.writer import write_facts, write_result
 from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, WIRELESS_LINK, proxy_seed
@@ -229,20 +230,41 @@ class System:
 # --- metrics from the logs -------------------------------------------------------------------
 
 
-def realtime_summary(config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float, **facts) -> dict:
-    """The run's `--json` object from its logs alone, as `wiremote report` recomputes it.
+def realtime_summary(
+    config: Config, out: Path, go_ns: int, end_ns: int, wall_s: float, mcap: bool = True, **facts
+) -> dict:
+    """The run's `--json` object from its logs alone, as `wiremote report` recomputes it; and
+    (unless not `mcap`) run.mcap from the same reading of the logs.
 
     The measured window [go_ns, end_ns] (host monotonic), the wall time and any other `facts`
     are recorded in run.json first, so that the reader finds what this summary used."""
     write_facts(out, go_ns=go_ns, end_ns=end_ns, wall_s=wall_s, **facts)
-    return summarise(read_run(out, config))
+    data = read_run(out, config)
+    if mcap:
+        write_mcap(data, Path(out) / layout.MCAP)
+    return summarise(data)
 
 
-def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None) -> int:
-    """The `wiremote run` command: start, wait --duration (or a signal), stop, report."""
+def run(
+    config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None, foxglove=None
+) -> int:
+    """The `wiremote run` command: start, wait --duration (or a signal), stop, report; with
+    `foxglove` (an Address), the live view served there while the run goes (services.live)."""
     from wiremote.analysis.summary import format_table
 
     directory = Path(out) if out else default_out_dir(config)
+    feed = None
+    if foxglove is not None:
+        from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
+
+        try:
+            view = LiveView(config, foxglove)
+        except LiveViewUnavailable as e:
+            print(f"wiremote run: {e}", file=sys.stderr)
+            return 2
+        where = f"ws://{foxglove.host}:{view.port}"
+        print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
+        feed = DirectoryFeed(view, directory)
     key = os.environ.get("WIREMOTE_KEY")
     key_file = os.environ.get("WIREMOTE_KEY_FILE")
     if key_file:
@@ -269,9 +291,14 @@ def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int |
             if failed:
                 print(f"wiremote run: {', '.join(failed)} exited early; see {directory}", file=sys.stderr)
                 break
+            if feed is not None:
+                feed.poll()
             time.sleep(min(0.1, max(0.0, end - time.monotonic())))
     finally:
         system.stop()
+        if feed is not None:
+            feed.poll()
+            feed.view.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
     facts = {"interrupted": True} if interrupted else {}

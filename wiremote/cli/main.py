@@ -9,7 +9,7 @@ import time
 
 from netem.cli import bounded_int
 from netem.cli import register as register_netem_commands
-from wiremote.config.schema import Config, ConfigError, default_toml, resolve
+from wiremote.config.schema import Config, ConfigError, default_toml, json_schema, resolve
 
 EXIT_USAGE = 2
 
@@ -39,6 +39,14 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         "--print-config",
         action="store_true",
         help="print every key as resolved from --config/--set (the defaults without them), and exit",
+    )
+    parser.add_argument(
+        "--format",
+        dest="config_format",
+        choices=("toml", "json-schema"),
+        default="toml",
+        help="with --print-config: the defaults as commented TOML (default), or a JSON Schema "
+        "(draft 2020-12) of a config file: every key's type, range, default and meaning",
     )
 
 
@@ -75,7 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not available():
             print(f"wiremote run: --metrics-base-port: {MISSING}", file=sys.stderr)
             return EXIT_USAGE
-    return run(load_config(args), args.out, args.json, metrics_base_port)
+    return run(load_config(args), args.out, args.json, metrics_base_port, foxglove=args.foxglove)
 
 
 def _with_config(main):
@@ -89,6 +97,7 @@ def _with_config(main):
 
 def _register_services(subparsers) -> None:
     from services import camera, controller, robot, soak, stack
+    from services.live import add_foxglove_option
 
     run = subparsers.add_parser(
         "run",
@@ -109,6 +118,7 @@ def _register_services(subparsers) -> None:
         "(on their control port, with the run's control.token) on PORT..PORT+4; 0: any free ports. "
         "Each URL is printed on stderr and recorded in run.json",
     )
+    add_foxglove_option(run)
     run.set_defaults(func=cmd_run)
     for module in (camera, controller, robot, stack, soak):
         module.register(subparsers, add_run_options)
@@ -117,12 +127,24 @@ def _register_services(subparsers) -> None:
         parser.set_defaults(func=_with_config(parser.get_default("func")))
 
 
+def version() -> str:
+    """The installed package's version (pyproject.toml's, through the package metadata)."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("wiremote")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wiremote",
         description="Where to place the control of a camera-observed robot reached over a wireless link: "
         "the networked prototype, its impairment proxy and a deterministic simulator.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sim = subparsers.add_parser(
         "sim",
@@ -146,8 +168,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if getattr(args, "print_config", False):
-            # as resolved from --config/--set: the reverse links show what they copy
-            print(default_toml(load_config(args)), end="")
+            if args.config_format == "json-schema":
+                print(json.dumps(json_schema(), indent=2))
+            else:
+                # as resolved from --config/--set: the reverse links show what they copy
+                print(default_toml(load_config(args)), end="")
             return 0
         return args.func(args)
     except ConfigError as e:
