@@ -15,6 +15,8 @@ from wiremote.nodes.node import (
     SyncParams,
 )
 
+__all__ = ["CameraNode"]
+
 
 class CameraNode(Node):
     """Observes the true pose at `fps`, adds measurement noise, stamps the capture time."""
@@ -30,9 +32,11 @@ class CameraNode(Node):
         self._noise: list[list[float]] = []
 
     def next_timer_ns(self) -> int:
+        """The next capture (own clock, ns): the camera syncs with no one."""
         return self._capture_due_ns
 
     def capture_due(self, now_ns: int) -> bool:
+        """Whether a capture is due at now_ns, so the driver knows to pass the true pose."""
         return now_ns >= self._capture_due_ns
 
     def handle_timer(self, now_ns: int, true_pose: Pose | None = None) -> None:
@@ -52,7 +56,3 @@ class CameraNode(Node):
         obs = Observation(self._next_seq("observation"), now_ns, now_ns, x + nx, y + ny, theta + nt)
         self._outgoing.append(("controller", obs))
         self._capture_due_ns = next_slot_ns(self._capture_due_ns, self.period_ns, now_ns)
-
-    def handle_message(self, peer: str, message, now_ns: int) -> None:
-        if not self._handle_sync(peer, message, now_ns):
-            self._reject(now_ns, "unexpected", type(message).__name__)

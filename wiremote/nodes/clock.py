@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+__all__ = ["ClockSpec", "PeerClock", "next_slot_ns"]
+
 
 @dataclass(frozen=True)
 class ClockSpec:
@@ -19,9 +21,11 @@ class ClockSpec:
     drift_ppm: float = 0.0
 
     def local_ns(self, true_ns: int) -> int:
+        """The node's clock reading at true time true_ns."""
         return int(true_ns + self.offset_s * 1e9 + true_ns * self.drift_ppm * 1e-6)
 
     def true_ns(self, local_ns: int) -> int:
+        """The true time at which the node's clock reads local_ns (truncated to the ns)."""
         return int((local_ns - self.offset_s * 1e9) / (1.0 + self.drift_ppm * 1e-6))
 
 
@@ -46,9 +50,11 @@ class PeerClock:
 
     @property
     def synced(self) -> bool:
+        """Whether at least one sample came in, so that to_local means something."""
         return bool(self.samples)
 
     def add_sample(self, t1: int, t2: int, t3: int, t4: int) -> None:
+        """One exchange: t1 sent and t4 received (ours), t2 received and t3 sent (the peer's), ns."""
         delay = (t4 - t1) - (t3 - t2)
         if delay < 0 or t4 < t1:
             return  # impossible unless a clock jumped; ignore
@@ -80,12 +86,14 @@ class PeerClock:
         return self._offset_ns + self._drift * (local_ns - self._origin_ns)
 
     def to_local(self, peer_ns: int) -> int:
+        """A time of the peer's clock in ours, ns."""
         # offset depends on local time only through ppm-scale drift: one fixed-point step suffices.
         guess = peer_ns - self.offset_ns(peer_ns - int(self._offset_ns))
         return int(peer_ns - self.offset_ns(int(guess)))
 
     @property
     def drift_ppm(self) -> float:
+        """The peer clock's rate relative to ours, minus one, in parts per million."""
         return self._drift * 1e6
 
 

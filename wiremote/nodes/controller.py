@@ -7,6 +7,7 @@ Which steps it runs and what it sends is its placement's row of the cut table
 from __future__ import annotations
 
 from collections import deque
+from typing import Any
 
 from wiremote.model.control import ControlGains, ControlLaw
 from wiremote.model.kinematics import Pose, RobotParams
@@ -23,6 +24,8 @@ from wiremote.nodes.node import (
 )
 from wiremote.nodes.pipeline import CommandHistory, PoseEstimator, Predictor, SlipLearner
 from wiremote.nodes.strategies import SendStrategy
+
+__all__ = ["ControllerNode"]
 
 
 class ControllerNode(Node):
@@ -79,18 +82,21 @@ class ControllerNode(Node):
         self._stream_due_ns: int | None = None
 
     def next_timer_ns(self) -> int | None:
+        """The next sync request or stage message, whichever is first (own clock, ns)."""
         due = super().next_timer_ns()
         if self._stream_due_ns is not None:
             due = self._stream_due_ns if due is None else min(due, self._stream_due_ns)
         return due
 
     def handle_timer(self, now_ns: int) -> None:
+        """Send what is due at now_ns: sync requests, the stage message."""
         self._run_sync(now_ns)
         if self._stream_due_ns is not None and now_ns >= self._stream_due_ns:
             self._send_stage(now_ns)
             self._stream_due_ns = self.strategy.next_send_ns(now_ns)
 
-    def handle_message(self, peer: str, message, now_ns: int) -> None:
+    def handle_message(self, peer: str, message: object, now_ns: int) -> None:
+        """The camera's observations, the robot's status, clock synchronisation; else refused."""
         if self._handle_sync(peer, message, now_ns):
             return
         if isinstance(message, Observation) and peer == "camera":
@@ -162,6 +168,7 @@ class ControllerNode(Node):
             self._learn(now_ns)
 
     def peer_restarted(self, peer: str, now_ns: int) -> None:
+        """As Node's, and the peer's stream ordering starts again."""
         super().peer_restarted(peer, now_ns)
         if peer == "camera":
             self._newest_obs_seq = -1
@@ -181,7 +188,9 @@ class ControllerNode(Node):
         assert self._latest is not None
         obs_seq, capture_ns, pose = self._latest
         seq = self._next_seq("stage")
-        parts: dict[str, tuple] = {}
+        # Each part's values in STAGE_PARTS order: ints, floats or tuples of floats by part,
+        # which the row's message type takes by position.
+        parts: dict[str, tuple[Any, ...]] = {}
         if self._sends_observation:
             parts["observation"] = (obs_seq, capture_ns, *pose)
         if self._sends_slip:
@@ -206,7 +215,7 @@ class ControllerNode(Node):
                         # Assumed to act after the predicted delay, and never corrected.
                         self.history.add(act_ns, left, right)
                         self.history_known_until_ns = act_ns
-        values = (seq, now_ns)
+        values: tuple[Any, ...] = (seq, now_ns)
         for part in self._stage_parts:
             values += parts[part]
         message = self.row.stage_message(*values)

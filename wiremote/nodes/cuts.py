@@ -19,21 +19,26 @@ order (`STAGE_PARTS`), so a node builds and reads it from the row alone.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 from wiremote.nodes.messages import (
     ModelledPose,
     PoseEstimate,
     PredictedPose,
     RelayedObservation,
+    StageMessage,
     TargetedPose,
     WheelCommand,
 )
 
-STEPS = ("estimate", "error_model", "predict", "target", "control")
-ARCHITECTURES = {"robot": 0, "controller": 5}
+__all__ = ["ARCHITECTURES", "CUTS", "STAGE_PARTS", "STEPS", "Cut", "Placement"]
 
-# The fields of each part of a stage message, after (seq, sent_ns).
-STAGE_PARTS = {
+STEPS: Final = ("estimate", "error_model", "predict", "target", "control")
+ARCHITECTURES: Final = {"robot": 0, "controller": 5}
+
+# The fields of each part of a stage message, after (seq, sent_ns); each part is also a
+# Protocol of wiremote.nodes.messages (CarriesObservation, ...).
+STAGE_PARTS: Final[dict[str, tuple[str, ...]]] = {
     # The camera's observation, its capture time in the controller's clock (estimated from cut 1 on).
     "observation": ("obs_seq", "capture_ns", "x_mm", "y_mm", "theta_rad"),
     # Step 3's pose, for the time the robot will act on it (controller's clock).
@@ -54,7 +59,7 @@ class Cut:
     index: int
     controller_steps: tuple[str, ...]
     robot_steps: tuple[str, ...]
-    stage_message: type
+    stage_message: type[StageMessage]
     stage_parts: tuple[str, ...]  # what the stage message carries, in field order
     # Whose clock each node estimates: the controller converts the camera's capture
     # times and the robot's reports; the robot converts capture times only when the
@@ -88,7 +93,7 @@ class Cut:
 
 _CONTROLLER_PEERS = ("camera", "robot")
 
-CUTS = (
+CUTS: Final = (
     Cut(0, (), STEPS, RelayedObservation, ("observation",), _CONTROLLER_PEERS, ("controller",)),
     Cut(1, STEPS[:1], STEPS[1:], PoseEstimate, ("observation",), _CONTROLLER_PEERS, ("controller",)),
     Cut(2, STEPS[:2], STEPS[2:], ModelledPose, ("observation", "slip"), _CONTROLLER_PEERS, ("controller",)),
@@ -132,6 +137,6 @@ class Placement:
         return CUTS[self.cut]
 
     @property
-    def stage_message(self) -> type:
+    def stage_message(self) -> type[StageMessage]:
         """The message type that crosses the wireless link."""
         return CUTS[self.cut].stage_message

@@ -5,7 +5,21 @@ Times are the reporting node's clock, integer nanoseconds.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, TypeAlias
+
+__all__ = [
+    "ClockSample",
+    "CommandApplied",
+    "Event",
+    "ObservationUsed",
+    "PeerRestarted",
+    "Rejected",
+    "SlipLearned",
+    "StageSent",
+    "StreamDelay",
+    "Tick",
+    "Watchdog",
+]
 
 
 class Tick(NamedTuple):
@@ -61,6 +75,8 @@ class ObservationUsed(NamedTuple):
 
 
 class SlipLearned(NamedTuple):
+    """The node that runs step 2 closed a window: one (wheel, bin) error estimate."""
+
     t_ns: int
     wheel: int  # 0 left, 1 right
     bin: int
@@ -69,6 +85,8 @@ class SlipLearned(NamedTuple):
 
 
 class ClockSample(NamedTuple):
+    """A clock-synchronisation exchange with `peer` completed."""
+
     t_ns: int
     peer: str
     offset_ns: int  # estimated peer − own, after this sample
@@ -76,6 +94,8 @@ class ClockSample(NamedTuple):
 
 
 class Rejected(NamedTuple):
+    """An input was refused, by the node or by its shell's codec (services log those too)."""
+
     t_ns: int
     reason: str  # malformed | auth | replay | stale | unexpected | implausible
     detail: str
@@ -86,3 +106,18 @@ class PeerRestarted(NamedTuple):
 
     t_ns: int
     peer: str
+
+
+# Any record a node reports.
+Event: TypeAlias = (
+    Tick
+    | CommandApplied
+    | Watchdog
+    | StageSent
+    | StreamDelay
+    | ObservationUsed
+    | SlipLearned
+    | ClockSample
+    | Rejected
+    | PeerRestarted
+)

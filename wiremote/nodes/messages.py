@@ -13,6 +13,30 @@ each carries, and in which field order, is the table in wiremote.nodes.cuts).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Protocol, TypeAlias
+
+__all__ = [
+    "STAGE_MESSAGES",
+    "AppliedCommand",
+    "CarriesObservation",
+    "CarriesPrediction",
+    "CarriesSlip",
+    "CarriesTarget",
+    "CarriesWheels",
+    "Message",
+    "ModelledPose",
+    "Observation",
+    "PoseEstimate",
+    "PredictedPose",
+    "RelayedObservation",
+    "RobotStatus",
+    "StageMessage",
+    "Stamped",
+    "SyncReply",
+    "SyncRequest",
+    "TargetedPose",
+    "WheelCommand",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +135,13 @@ class WheelCommand:
     right_mm_s: float
 
 
-STAGE_MESSAGES = (
+# Any stage message: what the controller sends the robot at some cut.
+StageMessage: TypeAlias = (
+    RelayedObservation | PoseEstimate | ModelledPose | PredictedPose | TargetedPose | WheelCommand
+)
+
+# Indexed by cut.
+STAGE_MESSAGES: Final[tuple[type[StageMessage], ...]] = (
     RelayedObservation,
     PoseEstimate,
     ModelledPose,
@@ -119,6 +149,76 @@ STAGE_MESSAGES = (
     TargetedPose,
     WheelCommand,
 )
+
+
+# --- the parts of a stage message (wiremote.nodes.cuts.STAGE_PARTS), as types ------------
+# A node reads a stage message by its cut's row, not by its class: these say which
+# fields a message carrying a part has (tests/nodes/test_cuts.py checks them against
+# STAGE_PARTS). Read-only properties, so the frozen dataclasses match them.
+
+
+class Stamped(Protocol):
+    """Any message: its sequence number and its sender's clock at sending (ns)."""
+
+    @property
+    def seq(self) -> int: ...
+    @property
+    def sent_ns(self) -> int: ...
+
+
+class CarriesObservation(Stamped, Protocol):
+    """A stage message with the camera's observation (part `observation`)."""
+
+    @property
+    def obs_seq(self) -> int: ...
+    @property
+    def capture_ns(self) -> int: ...
+    @property
+    def x_mm(self) -> float: ...
+    @property
+    def y_mm(self) -> float: ...
+    @property
+    def theta_rad(self) -> float: ...
+
+
+class CarriesPrediction(Stamped, Protocol):
+    """A stage message with step 3's pose for `act_ns` (part `prediction`)."""
+
+    @property
+    def act_ns(self) -> int: ...
+    @property
+    def x_mm(self) -> float: ...
+    @property
+    def y_mm(self) -> float: ...
+    @property
+    def theta_rad(self) -> float: ...
+
+
+class CarriesTarget(Stamped, Protocol):
+    """A stage message with step 4's target point (part `target`)."""
+
+    @property
+    def target_x_mm(self) -> float: ...
+    @property
+    def target_y_mm(self) -> float: ...
+
+
+class CarriesSlip(Stamped, Protocol):
+    """A stage message with step 2's per-bin mean wheel errors, mm/s (part `slip`)."""
+
+    @property
+    def slip_left_mm_s(self) -> tuple[float, ...]: ...
+    @property
+    def slip_right_mm_s(self) -> tuple[float, ...]: ...
+
+
+class CarriesWheels(Stamped, Protocol):
+    """A stage message with step 5's commanded wheel speeds, mm/s (part `wheels`)."""
+
+    @property
+    def left_mm_s(self) -> float: ...
+    @property
+    def right_mm_s(self) -> float: ...
 
 
 # --- robot → controller -----------------------------------------------------------
@@ -156,15 +256,22 @@ class RobotStatus:
 
 @dataclass(frozen=True, slots=True)
 class SyncRequest:
+    """Any node → a peer: asks for the peer's clock (t1 = `sent_ns`, the requester's clock)."""
+
     seq: int
     sent_ns: int  # t1, requester's clock
 
 
 @dataclass(frozen=True, slots=True)
 class SyncReply:
+    """The peer's answer: t2 (received) and t3 (`sent_ns`) in its clock, t1 echoed."""
+
     seq: int
     sent_ns: int  # t3, replier's clock
     request_seq: int
     request_sent_ns: int  # t1, echoed
     request_received_ns: int  # t2, replier's clock
 
+
+# Any message that crosses a link (the codec's streams).
+Message: TypeAlias = Observation | StageMessage | RobotStatus | SyncRequest | SyncReply

@@ -19,20 +19,35 @@ All times are the node's own clock, integer nanoseconds. The simulator
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 from wiremote.nodes import events as ev
 from wiremote.nodes.clock import PeerClock
+from wiremote.nodes.events import Event
 from wiremote.nodes.messages import (
+    Message,
     SyncReply,
     SyncRequest,
 )
 
-STOP = (0.0, 0.0)
-MAX_ECHOES_PER_STATUS = 16
+__all__ = [
+    "MAX_ECHOES_PER_STATUS",
+    "STOP",
+    "CameraParams",
+    "DelayPredictor",
+    "LearnerParams",
+    "Node",
+    "SyncParams",
+]
+
+STOP: Final = (0.0, 0.0)  # wheel speeds (left, right), mm/s
+MAX_ECHOES_PER_STATUS: Final = 16
 
 
 @dataclass(frozen=True)
 class CameraParams:
+    """The camera's frame rate (Hz) and measurement noise."""
+
     fps: float = 30.0
     position_noise_mm: float = 0.5  # standard deviation of each coordinate
     heading_noise_rad: float = 0.005
@@ -49,6 +64,8 @@ class SyncParams:
 
 @dataclass(frozen=True)
 class LearnerParams:
+    """How step 2 learns the slip model: window length and how much a new estimate weighs."""
+
     interval_s: float = 1.0  # observations per least-squares slip estimate
     forgetting: float = 0.2  # the smallest weight a new estimate gets
     prior_weight: float = 2.0  # the prior counts as this many estimates
@@ -73,8 +90,8 @@ class Node:
     name = "node"
 
     def __init__(self, sync: SyncParams, sync_peers: tuple[str, ...], start_ns: int):
-        self._outgoing: list[tuple[str, object]] = []
-        self._events: list = []
+        self._outgoing: list[tuple[str, Message]] = []
+        self._events: list[Event] = []
         self._seq: dict[str, int] = {}
         self.sync = sync
         self.peer_clocks = {peer: PeerClock() for peer in sync_peers}
@@ -82,15 +99,18 @@ class Node:
         self._sync_requests: dict[str, dict[int, int]] = {peer: {} for peer in sync_peers}
 
     # --- outputs --------------------------------------------------------------
-    def take_outgoing(self) -> list[tuple[str, object]]:
+    def take_outgoing(self) -> list[tuple[str, Message]]:
+        """The datagrams to send since the last call: (peer, message)."""
         out, self._outgoing = self._outgoing, []
         return out
 
-    def take_events(self) -> list:
+    def take_events(self) -> list[Event]:
+        """The run-log records since the last call, in order."""
         out, self._events = self._events, []
         return out
 
     def next_timer_ns(self) -> int | None:
+        """When the node next wants handle_timer (own clock, ns); None: no timer."""
         return min(self._sync_due_ns.values(), default=None)
 
     def _next_seq(self, stream: str) -> int:
@@ -113,7 +133,13 @@ class Node:
             interval = self.sync.fast_interval_ms if fast else self.sync.interval_ms
             self._sync_due_ns[peer] = now_ns + int(interval * 1e6)
 
-    def _handle_sync(self, peer: str, message, now_ns: int) -> bool:
+    def handle_message(self, peer: str, message: object, now_ns: int) -> None:
+        """A decoded datagram from `peer`, arrived at now_ns (own clock). Here: clock
+        synchronisation only, anything else refused; the controller and robot add their streams."""
+        if not self._handle_sync(peer, message, now_ns):
+            self._reject(now_ns, "unexpected", type(message).__name__)
+
+    def _handle_sync(self, peer: str, message: object, now_ns: int) -> bool:
         if isinstance(message, SyncRequest):
             reply = SyncReply(self._next_seq("sync_reply"), now_ns, message.seq, message.sent_ns, now_ns)
             self._outgoing.append((peer, reply))

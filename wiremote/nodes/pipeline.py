@@ -14,18 +14,26 @@ from __future__ import annotations
 
 import bisect
 import math
+from collections.abc import Iterable, Sequence
 
 from wiremote.model.kinematics import Pose, RobotParams, wrap_angle
 from wiremote.model.slip import BinnedErrorModel, estimate_slip
 from wiremote.nodes.cuts import ARCHITECTURES, STEPS, Placement  # re-exported: importers predate cuts.py
 
+# (duration_s, left_mm_s, right_mm_s): a wheel command held for a while.
+Segment = tuple[float, float, float]
+# (start_ns, (left_mm_s, right_mm_s)): a command assumed to come into force.
+Entry = tuple[int, tuple[float, float]]
+
 __all__ = [
     "ARCHITECTURES",
     "STEPS",
     "CommandHistory",
+    "Entry",
     "Placement",
     "PoseEstimator",
     "Predictor",
+    "Segment",
     "SlipLearner",
     "expected_segments",
     "predict_pose",
@@ -48,6 +56,7 @@ class CommandHistory:
         self.revision = 0  # changes when an entry lands before the last one (the past changed)
 
     def add(self, start_ns: int, left_mm_s: float, right_mm_s: float) -> None:
+        """The command (mm/s) in force from start_ns on; it may land in the past."""
         if self.starts and start_ns < self.starts[-1]:
             i = bisect.bisect_right(self.starts, start_ns)
             self.starts.insert(i, start_ns)
@@ -63,7 +72,7 @@ class CommandHistory:
                 del self.starts[:cut]
                 del self.commands[:cut]
 
-    def segments(self, from_ns: int, to_ns: int, extra=()) -> list[tuple[float, float, float]]:
+    def segments(self, from_ns: int, to_ns: int, extra: Sequence[Entry] = ()) -> list[Segment]:
         """(duration_s, left, right) held between two times; `extra` adds assumed future entries."""
         if to_ns <= from_ns:
             return []
@@ -75,7 +84,7 @@ class CommandHistory:
             starts = [s for s, _ in merged]
             commands = [c for _, c in merged]
         i = bisect.bisect_right(starts, from_ns) - 1
-        out = []
+        out: list[Segment] = []
         t = from_ns
         current = commands[i] if i >= 0 else (0.0, 0.0)
         for j in range(i + 1, len(starts)):
@@ -105,6 +114,7 @@ class PoseEstimator:
         self.last: tuple[int, Pose] | None = None
 
     def estimate(self, capture_ns: int, pose: Pose) -> Pose | None:
+        """The pose captured at capture_ns, heading wrapped; None: not newer, or an impossible jump."""
         if self.last is not None:
             t0, p0 = self.last
             dt_s = (capture_ns - t0) * 1e-9
@@ -118,7 +128,7 @@ class PoseEstimator:
         return pose
 
 
-def expected_segments(segments, model: BinnedErrorModel):
+def expected_segments(segments: Iterable[Segment], model: BinnedErrorModel) -> list[Segment]:
     """Commanded segments turned into the speeds the slip model expects."""
     expected = model.expected_speed
     return [(d, expected(0, left), expected(1, right)) for d, left, right in segments]
@@ -126,7 +136,7 @@ def expected_segments(segments, model: BinnedErrorModel):
 
 def predict_pose(
     pose: Pose,
-    segments: list[tuple[float, float, float]],
+    segments: list[Segment],
     model: BinnedErrorModel,
     robot: RobotParams,
 ) -> Pose:
@@ -169,7 +179,7 @@ class Predictor:
 
     def __init__(self, robot: RobotParams):
         self.robot = robot
-        self._key: tuple | None = None
+        self._key: tuple[int, Pose, int, int] | None = None
         self._checkpoint: tuple[int, Pose] | None = None
 
     def predict(
@@ -180,13 +190,15 @@ class Predictor:
         history: CommandHistory,
         model: BinnedErrorModel,
         settled_until_ns: int,
-        assumed=(),
+        assumed: Sequence[Entry] = (),
     ) -> Pose:
         """The pose at until_ns; history before settled_until_ns is final, `assumed` adds future entries."""
         key = (capture_ns, pose, model.version, history.revision)
-        if key != self._key:
-            self._key, self._checkpoint = key, (capture_ns, pose)
-        t, start = self._checkpoint
+        checkpoint = self._checkpoint
+        if key != self._key or checkpoint is None:
+            self._key = key
+            checkpoint = self._checkpoint = (capture_ns, pose)
+        t, start = checkpoint
         # Checkpoint only at the start of a command, so no command is ever split in two:
         # sub-stepping then matches a prediction from scratch exactly.
         i = bisect.bisect_right(history.starts, min(settled_until_ns, until_ns)) - 1
@@ -222,7 +234,11 @@ class SlipLearner:
         return learned
 
     def learn(self, window: list[tuple[int, Pose]], history: CommandHistory) -> dict[tuple[int, int], float]:
-        pairs, displacements, turns = [], [], []
+        """Least-squares the slip over consecutive pairs of `window` and update the model;
+        returns the (wheel, bin) errors learned."""
+        pairs: list[list[Segment]] = []
+        displacements: list[float] = []
+        turns: list[float] = []
         W = self.robot.wheel_base_mm
         for (t1, p1), (t2, p2) in zip(window[:-1], window[1:], strict=True):
             segments = history.segments(t1, t2)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import cast
 
 from wiremote.model.control import ControlGains, ControlLaw
 from wiremote.model.kinematics import Pose, RobotParams
@@ -18,7 +19,13 @@ from wiremote.nodes.clock import next_slot_ns
 from wiremote.nodes.cuts import Placement
 from wiremote.nodes.messages import (
     AppliedCommand,
+    CarriesObservation,
+    CarriesPrediction,
+    CarriesSlip,
+    CarriesTarget,
+    CarriesWheels,
     RobotStatus,
+    StageMessage,
 )
 from wiremote.nodes.node import (
     MAX_ECHOES_PER_STATUS,
@@ -28,6 +35,8 @@ from wiremote.nodes.node import (
     SyncParams,
 )
 from wiremote.nodes.pipeline import CommandHistory, PoseEstimator, Predictor, SlipLearner
+
+__all__ = ["RobotNode"]
 
 
 class RobotNode(Node):
@@ -78,7 +87,9 @@ class RobotNode(Node):
         self.wheels = STOP  # commanded (v'_l, v'_r) in force
         self._tick_due_ns = start_ns
         self._applied: deque[AppliedCommand] = deque(maxlen=status_history)
-        self._latest = None  # newest stage message
+        # The newest stage message. Its class is the row's: what it carries is read by the
+        # row's parts (casts to the part's Protocol, which the class check makes true).
+        self._latest: StageMessage | None = None
         self._newest_stage_seq = -1
         self._latest_fresh = False  # not yet acted on
         self._last_input_ns: int | None = None
@@ -88,13 +99,16 @@ class RobotNode(Node):
         self._echoes: list[tuple[int, int]] = []  # (seq, received) since the last status
 
     def next_timer_ns(self) -> int:
+        """The next tick or sync request, whichever is first (own clock, ns)."""
         due = super().next_timer_ns()
         return self._tick_due_ns if due is None else min(due, self._tick_due_ns)
 
     def tick_due(self, now_ns: int) -> bool:
+        """Whether a tick is due at now_ns, so the driver advances the world first."""
         return now_ns >= self._tick_due_ns
 
-    def handle_message(self, peer: str, message, now_ns: int) -> None:
+    def handle_message(self, peer: str, message: object, now_ns: int) -> None:
+        """The controller's stage messages of this cut, clock synchronisation; else refused."""
         if self._handle_sync(peer, message, now_ns):
             return
         if type(message) is not self.stage_type or peer != "controller":
@@ -107,31 +121,34 @@ class RobotNode(Node):
         if self._takes_observation and not self._take_observation(message, now_ns):
             return
         if self._takes_slip:
-            self.model.load(message.slip_left_mm_s, message.slip_right_mm_s)
+            slip = cast(CarriesSlip, message)
+            self.model.load(slip.slip_left_mm_s, slip.slip_right_mm_s)
         self._latest, self._latest_fresh = message, True
         self._newest_stage_seq = message.seq
         self._last_input_ns = now_ns
         self._echo(message.seq, now_ns)
 
-    def _take_observation(self, message, now_ns: int) -> bool:
+    def _take_observation(self, message: StageMessage, now_ns: int) -> bool:
         """Steps 1..k on the observation a stage message carries; False: nothing new to act on."""
         clock = self.peer_clocks["controller"]
         if not clock.synced:
             return False
-        capture_ns = clock.to_local(message.capture_ns)
-        pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
+        obs = cast(CarriesObservation, message)
+        capture_ns = clock.to_local(obs.capture_ns)
+        pose = Pose(obs.x_mm, obs.y_mm, obs.theta_rad)
         if self._estimate is not None and capture_ns <= self._estimate[0]:
             # The same observation again (the stream repeats it until a new one comes).
             self._latest, self._newest_stage_seq = message, message.seq
             self._echo(message.seq, now_ns)
             return False
         if self.row.robot_runs("estimate"):
-            pose = self.estimator.estimate(capture_ns, pose)
-            if pose is None:
-                self._reject(now_ns, "implausible", f"observation {message.obs_seq}")
+            estimate = self.estimator.estimate(capture_ns, pose)
+            if estimate is None:
+                self._reject(now_ns, "implausible", f"observation {obs.obs_seq}")
                 return False
+            pose = estimate
         self._estimate = (capture_ns, pose)
-        self._events.append(ev.ObservationUsed(now_ns, message.obs_seq, now_ns - capture_ns))
+        self._events.append(ev.ObservationUsed(now_ns, obs.obs_seq, now_ns - capture_ns))
         if self.row.robot_runs("error_model"):
             for (wheel, b), error in self.learner.add(capture_ns, pose, self.history).items():
                 self._events.append(ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b]))
@@ -142,11 +159,13 @@ class RobotNode(Node):
             self._echoes.append((seq, received_ns))
 
     def peer_restarted(self, peer: str, now_ns: int) -> None:
+        """As Node's, and the controller's stream ordering starts again."""
         super().peer_restarted(peer, now_ns)
         if peer == "controller":
             self._newest_stage_seq = -1
 
     def handle_timer(self, now_ns: int) -> None:
+        """Send due sync requests; tick if due (steps k+1..5, the watchdog, the status)."""
         self._run_sync(now_ns)
         if now_ns >= self._tick_due_ns:
             self._tick(now_ns)
@@ -184,17 +203,24 @@ class RobotNode(Node):
             # Each message is acted on once; the wheels hold until the next.
             return self.wheels, self._applied[-1].source_seq if self._applied else -1
         self._latest_fresh = False
+        # Set with the first input, which the watchdog waits for; with the observation
+        # that came with it when the robot predicts.
         message = self._latest
+        assert message is not None
         if self._runs_predict:
             # From the capture to now with the commands we know we applied: our history is final.
+            assert self._estimate is not None
             capture_ns, pose = self._estimate
             pose = self.pose_predictor.predict(capture_ns, pose, now_ns, self.history, self.model, now_ns)
         elif self._takes_prediction:
-            pose = Pose(message.x_mm, message.y_mm, message.theta_rad)
+            predicted = cast(CarriesPrediction, message)
+            pose = Pose(predicted.x_mm, predicted.y_mm, predicted.theta_rad)
         else:
-            return (message.left_mm_s, message.right_mm_s), message.seq
+            wheels = cast(CarriesWheels, message)
+            return (wheels.left_mm_s, wheels.right_mm_s), message.seq
         if self._runs_target:
             target = self.selector.target_for(pose)
         else:
-            target = (message.target_x_mm, message.target_y_mm)
+            targeted = cast(CarriesTarget, message)
+            target = (targeted.target_x_mm, targeted.target_y_mm)
         return self.law.commands(pose, target, self.model), message.seq

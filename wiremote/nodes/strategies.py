@@ -36,12 +36,26 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from wiremote.nodes.clock import next_slot_ns
 
+__all__ = [
+    "AcpParams",
+    "AgeControl",
+    "FixedPeriod",
+    "OptimalParams",
+    "PeriodDelayOptimiser",
+    "SendStrategy",
+    "make_strategy",
+]
+
 
 class SendStrategy:
+    """What every send strategy answers: when to send next, given sends and echoes."""
+
     name = "abstract"
 
     def __init__(self) -> None:
@@ -59,6 +73,8 @@ class SendStrategy:
 
 
 class FixedPeriod(SendStrategy):
+    """A constant period on an absolute schedule (the baseline)."""
+
     name = "fixed"
 
     def __init__(self, period_ms: float):
@@ -68,15 +84,18 @@ class FixedPeriod(SendStrategy):
 
     @property
     def period_ms(self) -> float:
+        """The period, ms."""
         return self.period_ns * 1e-6
 
     def next_send_ns(self, now_ns: int) -> int:
+        """The current deadline; the first call starts the schedule at now_ns."""
         if self._deadline_ns is None:
             self._deadline_ns = now_ns
             self.trace.append((now_ns, self.period_ms, "fixed"))
         return self._deadline_ns
 
     def on_sent(self, seq: int, sent_ns: int) -> None:
+        """A message left: the deadline moves one period on (or past the missed slots)."""
         # Absolute schedule: a late send does not shift the later ones; a send
         # later than a whole period skips the missed slots instead of bursting.
         assert self._deadline_ns is not None
@@ -100,6 +119,7 @@ class _VariablePeriod(SendStrategy):
 
     @property
     def period_ms(self) -> float:
+        """The current period, ms."""
         return self.period_ns * 1e-6
 
     def _set_period(self, period_ms: float, now_ns: int, phase: str) -> None:
@@ -333,11 +353,13 @@ class PeriodDelayOptimiser(_VariablePeriod):
         self._failed = set()
         self._step = 1
         self._direction = direction
+        assert self.best is not None  # searches start from a dwell, which has a best
         self._probe(self.best + direction, now_ns)
 
     def _refresh_best(self) -> None:
         s = self._samples
         if self._phase == "dwell" and len(s) >= self.params.min_samples:
+            assert self.best is not None
             self.best_delay_ms = s.mean()
             self.best_half_width_ms = s.half_width(self.params.confidence_z)
             self.best_cost_ms = self.grid_ms[self.best] + self.best_delay_ms
@@ -441,9 +463,10 @@ class PeriodDelayOptimiser(_VariablePeriod):
     def _probe_failed(self, now_ns: int) -> None:
         if self.best is None:
             self.best = self.index
+        best = self.best
         if self._step > 1:
             self._step = 1
-            target = self.best + self._direction
+            target = best + self._direction
             if target != self.index:
                 self._probe(target, now_ns)
                 return
@@ -451,12 +474,13 @@ class PeriodDelayOptimiser(_VariablePeriod):
         if -self._direction not in self._failed:
             self._direction = -self._direction
             self._step = 1
-            self._probe(self.best + self._direction, now_ns)
+            self._probe(best + self._direction, now_ns)
             return
         self._dwell(now_ns)
 
     def _dwell(self, now_ns: int) -> None:
         p = self.params
+        assert self.best is not None  # a probe ended: the best so far is known
         search_ms = (now_ns - self._search_start_ns) * 1e-6
         dwell_ms = max(p.min_dwell_ms, search_ms * (1 - p.probe_fraction) / p.probe_fraction)
         self._dwell_until_ns = now_ns + int(dwell_ms * 1e6)
@@ -464,6 +488,7 @@ class PeriodDelayOptimiser(_VariablePeriod):
         self._enter("dwell", self.best, now_ns)
 
     def _drain(self, now_ns: int) -> None:
+        assert self.best is not None  # drains follow a probe compared with the best
         self._enter("drain", self.best + self._backoff_steps, now_ns)
 
     def _drained(self, now_ns: int) -> None:
@@ -597,11 +622,13 @@ class AgeControl(_VariablePeriod):
         self._epoch_delays = []
 
     def _after_send(self, sent_ns: int) -> None:
-        if self._epoch_start_ns is None:
+        epoch_start_ns = self._epoch_start_ns
+        if epoch_start_ns is None:
             self._start_epoch(sent_ns)
+            epoch_start_ns = sent_ns
             self.trace.append((sent_ns, self.period_ms, "acp"))
         self._epoch_sends.append(sent_ns)
-        silent_ms = (sent_ns - max(self._last_echo_ns, self._epoch_start_ns)) * 1e-6
+        silent_ms = (sent_ns - max(self._last_echo_ns, epoch_start_ns)) * 1e-6
         if silent_ms >= max(4 * self._epoch_ms(), 20 * self.period_ms):
             # Echoes stopped: no information; keep the rate and start again.
             self._start_epoch(sent_ns)
@@ -685,8 +712,8 @@ def make_strategy(
     min_period_ms: float = 1.0,
     max_period_ms: float = 50.0,
     watchdog_ms: float | None = None,
-    optimal: dict | None = None,
-    acp: dict | None = None,
+    optimal: Mapping[str, Any] | None = None,
+    acp: Mapping[str, Any] | None = None,
 ) -> SendStrategy:
     """The strategy `name`; `period_ms` is the fixed period and the others' starting period.
 
@@ -699,7 +726,9 @@ def make_strategy(
         )
     if name == "fixed":
         return FixedPeriod(period_ms)
-    bounds = dict(initial_period_ms=period_ms, min_period_ms=min_period_ms, max_period_ms=max_period_ms)
+    bounds: dict[str, Any] = dict(
+        initial_period_ms=period_ms, min_period_ms=min_period_ms, max_period_ms=max_period_ms
+    )
     if name == "optimal":
         return PeriodDelayOptimiser(OptimalParams(**bounds, **(optimal or {})))
     if name == "acp":

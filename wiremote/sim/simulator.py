@@ -11,24 +11,32 @@ import heapq
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
+from typing import Final
 
 import numpy as np
+from numpy.typing import NDArray
 
 from netem import Profile
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes.clock import ClockSpec
+from wiremote.nodes.events import Event
+from wiremote.nodes.messages import Message
+from wiremote.nodes.node import Node
 from wiremote.topology import LINK_OF
 from wiremote.wire.sizes import datagram_bytes
 
-_TIMER, _DELIVER = 0, 1
+__all__ = ["UNSIZED_BYTES", "LinkRecord", "SimResult", "simulate"]
+
+_TIMER: Final = 0
+_DELIVER: Final = 1
 
 
 @dataclass
 class LinkRecord:
     """Per-datagram record of one link: when it was offered and when it left (−1: dropped)."""
 
-    kind: list = field(default_factory=list)  # message types while running, their names after
+    kind: list[str] = field(default_factory=list)  # the message type's name
     sent_ns: list[int] = field(default_factory=list)
     released_ns: list[int] = field(default_factory=list)
     dropped: dict[str, int] = field(default_factory=dict)
@@ -36,17 +44,20 @@ class LinkRecord:
 
 @dataclass
 class SimResult:
+    """One simulated run: its config, what truly happened, what each node logged, each link's record."""
+
     config: Config
     wall_s: float
-    truth: dict[str, np.ndarray]  # per robot tick: t_s, x_mm, y_mm, theta_rad, commanded and actual speeds
-    events: dict[str, list]  # node → its events, in order
+    # Per robot tick: t_s, x_mm, y_mm, theta_rad, commanded and actual speeds.
+    truth: dict[str, NDArray[np.float64]]
+    events: dict[str, list[Event]]  # node → its events, in order
     links: dict[str, LinkRecord]
     clocks: dict[str, ClockSpec]
 
 
 # What a link that ignores sizes is offered instead of the datagram's size (positive,
 # as a size must be for the model's corruption draw).
-UNSIZED_BYTES = 1
+UNSIZED_BYTES: Final = 1
 
 
 def _uses_sizes(profile: Profile) -> bool:
@@ -57,6 +68,7 @@ def _uses_sizes(profile: Profile) -> bool:
 
 
 def _ideal(spec: ClockSpec) -> bool:
+    """A clock that reads true time: its conversions are the identity, and cost nothing."""
     return spec.offset_s == 0.0 and spec.drift_ppm == 0.0
 
 
@@ -83,26 +95,31 @@ def simulate(
     camera = build.camera_node(config, clocks["camera"].local_ns(0), streams["camera"])
     controller = build.controller_node(config, clocks["controller"].local_ns(0))
     robot = build.robot_node(config, clocks["robot"].local_ns(0))
-    nodes = {"camera": camera, "controller": controller, "robot": robot}
+    nodes: dict[str, Node] = {"camera": camera, "controller": controller, "robot": robot}
     world = build.world(config, streams["world"])
     models = build.link_models(config, streams)
     records = {name: LinkRecord() for name in models}
-    events: dict[str, list] = {name: [] for name in nodes}
+    # Per link, the message type of each datagram: named once at the end (cheaper per datagram).
+    kinds: dict[str, list[type[Message]]] = {name: [] for name in models}
+    events: dict[str, list[Event]] = {name: [] for name in nodes}
     end_ns = int(config["duration_s"] * 1e9)
 
-    heap: list = []
+    # (true time, order, _TIMER or _DELIVER, node, (sender, message) to deliver or None)
+    heap: list[tuple[int, int, int, str, tuple[str, Message] | None]] = []
     order = 0  # tie-breaker: equal times run in the order they were scheduled
     scheduled: dict[str, int | None] = dict.fromkeys(nodes)
-    truth_rows: list[tuple] = []
+    truth_rows: list[tuple[float, ...]] = []
 
     # Per node: true time → its clock, and its deadlines back (identity for an ideal clock).
-    to_local = {n: _identity if _ideal(spec) else spec.local_ns for n, spec in clocks.items()}
-    to_true = {
+    to_local: dict[str, Callable[[int], int]] = {
+        n: _identity if _ideal(spec) else spec.local_ns for n, spec in clocks.items()
+    }
+    to_true: dict[str, Callable[[int], int]] = {
         n: _identity if _ideal(spec) else partial(_deadline_true_ns, spec) for n, spec in clocks.items()
     }
     # Per (sender, receiver): the link's model, its record, and whether it needs sizes.
     routes = {
-        pair: (models[link].submit, records[link], _uses_sizes(models[link].profile))
+        pair: (models[link].submit, kinds[link], _uses_sizes(models[link].profile), records[link])
         for pair, link in LINK_OF.items()
     }
 
@@ -122,12 +139,11 @@ def simulate(
         nonlocal order
         node = nodes[name]
         for peer, message in node.take_outgoing():
-            submit, record, sized = routes[(name, peer)]
-            kind = type(message)
+            submit, link_kinds, sized, record = routes[(name, peer)]
             # The datagram the services would send, MAC included: the UDP payload,
             # which is what the proxy's `rate` counts too (wiremote.wire.sizes).
             verdict = submit(now_ns, datagram_bytes(name, message) if sized else UNSIZED_BYTES)
-            record.kind.append(kind)
+            link_kinds.append(type(message))
             record.sent_ns.append(now_ns)
             if not verdict.releases:
                 record.released_ns.append(-1)
@@ -174,12 +190,13 @@ def simulate(
             else:
                 controller.handle_timer(ctrl_local(t))
         else:
+            assert payload is not None
             source, message = payload
             nodes[name].handle_message(source, message, to_local[name](t))
         drain(name, t)
 
-    for record in records.values():
-        record.kind = [k.__name__ for k in record.kind]
+    for link, record in records.items():
+        record.kind = [k.__name__ for k in kinds[link]]
     columns = (
         "t_ns",
         "x_mm",

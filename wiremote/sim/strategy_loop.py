@@ -16,6 +16,8 @@ from netem import LinkModel, Profile
 from wiremote.nodes.strategies import SendStrategy
 from wiremote.sim.simulator import LinkRecord
 
+__all__ = ["drive"]
+
 
 def drive(
     strategy: SendStrategy,

@@ -48,11 +48,13 @@ import hmac
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping
+from typing import Any, Final, Protocol
 
 import msgpack
 
 from wiremote.nodes.messages import (
     AppliedCommand,
+    Message,
     ModelledPose,
     Observation,
     PoseEstimate,
@@ -66,24 +68,48 @@ from wiremote.nodes.messages import (
 )
 from wiremote.topology import NODES
 
-PROTOCOL_VERSION = 1
-MAC_BYTES = 32  # HMAC-SHA256
+__all__ = [
+    "INSECURE_KEY",
+    "LIFESPAN_NS",
+    "MAC_BYTES",
+    "MAX_APPLIED",
+    "MAX_BINS",
+    "MAX_DATAGRAM_BYTES",
+    "MAX_ECHOES",
+    "MIN_KEY_BYTES",
+    "PROTOCOL_VERSION",
+    "REASONS",
+    "STREAMS",
+    "STREAM_OF",
+    "SYNC_STREAMS",
+    "WINDOW",
+    "Codec",
+    "PeerClockView",
+    "ProtocolError",
+    "ReplayWindow",
+    "decode_body",
+    "encode_body",
+]
+
+PROTOCOL_VERSION: Final = 1
+MAC_BYTES: Final = 32  # HMAC-SHA256
 # Largest datagram accepted or produced: a RobotStatus with MAX_APPLIED changes is
 # ~1.4 kB; well under a 1500-byte Ethernet MTU, so nothing is ever IP-fragmented.
-MAX_DATAGRAM_BYTES = 1400
-MAX_APPLIED = 32  # AppliedCommand entries in one RobotStatus
-MAX_BINS = 16  # entries of a slip-model tuple
-MAX_ECHOES = 32  # stage messages echoed in one RobotStatus
-MAX_NAME_CHARS = 32
-MAX_ABS_FLOAT = 1e12  # no position, speed or angle on the wire comes close
-INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
-WINDOW = 64  # anti-replay window, in sequence numbers
-INSECURE_KEY = b"wiremote-insecure-published-key"
-MIN_KEY_BYTES = 16
+MAX_DATAGRAM_BYTES: Final = 1400
+MAX_APPLIED: Final = 32  # AppliedCommand entries in one RobotStatus
+MAX_BINS: Final = 16  # entries of a slip-model tuple
+MAX_ECHOES: Final = 32  # stage messages echoed in one RobotStatus
+MAX_NAME_CHARS: Final = 32
+MAX_ABS_FLOAT: Final = 1e12  # no position, speed or angle on the wire comes close
+INT64_MIN: Final = -(1 << 63)
+INT64_MAX: Final = (1 << 63) - 1
+WINDOW: Final = 64  # anti-replay window, in sequence numbers
+INSECURE_KEY: Final = b"wiremote-insecure-published-key"
+MIN_KEY_BYTES: Final = 16
 
-REASONS = ("malformed", "auth", "replay", "stale")
+REASONS: Final = ("malformed", "auth", "replay", "stale")
 
-STREAMS: dict[str, type] = {
+STREAMS: Final[dict[str, type[Message]]] = {
     "observation": Observation,
     "relayed_observation": RelayedObservation,
     "pose_estimate": PoseEstimate,
@@ -95,12 +121,12 @@ STREAMS: dict[str, type] = {
     "sync_request": SyncRequest,
     "sync_reply": SyncReply,
 }
-STREAM_OF = {cls: name for name, cls in STREAMS.items()}
-SYNC_STREAMS = frozenset({"sync_request", "sync_reply"})
+STREAM_OF: Final = {cls: name for name, cls in STREAMS.items()}
+SYNC_STREAMS: Final = frozenset({"sync_request", "sync_reply"})
 
 # How long a message stays useful (ns). Stage messages and status are superseded
 # every tick; a sync exchange stays valid for a couple of seconds.
-LIFESPAN_NS = {name: 500_000_000 for name in STREAMS} | {
+LIFESPAN_NS: Final = {name: 500_000_000 for name in STREAMS} | {
     "sync_request": 2_000_000_000,
     "sync_reply": 2_000_000_000,
 }
@@ -122,13 +148,14 @@ def _malformed(detail: str) -> ProtocolError:
 # --- field checkers --------------------------------------------------------------------
 
 
-def _int(value, low: int = INT64_MIN, high: int = INT64_MAX) -> int:
+# The checkers take what msgpack unpacked (Any) and return it typed, or raise.
+def _int(value: Any, low: int = INT64_MIN, high: int = INT64_MAX) -> int:
     if type(value) is not int or not low <= value <= high:
         raise _malformed(f"expected an integer in [{low}, {high}], got {type(value).__name__}")
     return value
 
 
-def _float(value) -> float:
+def _float(value: Any) -> float:
     if type(value) is int:  # msgpack may carry 2.0 as an int if a sender chose to
         value = float(value)
     if type(value) is not float or not math.isfinite(value) or abs(value) > MAX_ABS_FLOAT:
@@ -136,20 +163,20 @@ def _float(value) -> float:
     return value
 
 
-def _times(value) -> tuple[int, ...]:
+def _times(value: Any) -> tuple[int, ...]:
     """Echoed sequence numbers or receive times: non-negative int64s."""
     if type(value) is not list or len(value) > MAX_ECHOES:
         raise _malformed(f"expected at most {MAX_ECHOES} integers")
     return tuple(_int(v, 0) for v in value)
 
 
-def _floats(value) -> tuple[float, ...]:
+def _floats(value: Any) -> tuple[float, ...]:
     if type(value) is not list or len(value) > MAX_BINS:
         raise _malformed(f"expected at most {MAX_BINS} floats")
     return tuple(_float(v) for v in value)
 
 
-def _applied(value) -> tuple[AppliedCommand, ...]:
+def _applied(value: Any) -> tuple[AppliedCommand, ...]:
     if type(value) is not list or len(value) > MAX_APPLIED:
         raise _malformed(f"expected at most {MAX_APPLIED} applied commands")
     out = []
@@ -161,7 +188,7 @@ def _applied(value) -> tuple[AppliedCommand, ...]:
 
 
 # Per annotation (the dataclasses use postponed annotations: they are strings).
-_DECODE: dict[str, Callable] = {
+_DECODE: dict[str, Callable[[Any], object]] = {
     "int": _int,
     "float": _float,
     "tuple[float, ...]": _floats,
@@ -172,7 +199,7 @@ _DECODE: dict[str, Callable] = {
 _SIGNED_SEQ = {"source_seq", "obs_seq", "request_seq"}
 
 
-def _encode_value(annotation: str, value):
+def _encode_value(annotation: str, value: Any) -> object:
     if annotation == "tuple[AppliedCommand, ...]":
         if len(value) > MAX_APPLIED:
             raise ValueError(f"{len(value)} applied commands > {MAX_APPLIED}")
@@ -192,7 +219,7 @@ def _encode_value(annotation: str, value):
 
 # Per stream: the payload's (field name, annotation), i.e. every field but seq and sent_ns.
 _PAYLOAD: dict[str, tuple[tuple[str, str], ...]] = {
-    name: tuple((f.name, f.type) for f in dataclasses.fields(cls) if f.name not in ("seq", "sent_ns"))
+    name: tuple((f.name, str(f.type)) for f in dataclasses.fields(cls) if f.name not in ("seq", "sent_ns"))
     for name, cls in STREAMS.items()
 }
 for _fields in _PAYLOAD.values():
@@ -200,19 +227,20 @@ for _fields in _PAYLOAD.values():
         assert _type in _DECODE, f"no wire encoding for {_name}: {_type}"
 
 
-def encode_body(sender: str, epoch: int, message) -> bytes:
+def encode_body(sender: str, epoch: int, message: Message) -> bytes:
     """The envelope and payload, without the MAC (exposed for tests and tools)."""
     stream = STREAM_OF.get(type(message))
     if stream is None:
         raise TypeError(f"not a wire message: {type(message).__name__}")
     payload = [_encode_value(t, getattr(message, n)) for n, t in _PAYLOAD[stream]]
-    return msgpack.packb(
+    body: bytes = msgpack.packb(
         [PROTOCOL_VERSION, sender, stream, epoch, message.seq, message.sent_ns, payload],
         use_bin_type=True,
     )
+    return body
 
 
-def decode_body(body: bytes) -> tuple[str, int, str, object]:
+def decode_body(body: bytes) -> tuple[str, int, str, Message]:
     """(sender, epoch, stream, message) from an authenticated body; raises ProtocolError("malformed")."""
     try:
         envelope = msgpack.unpackb(
@@ -240,7 +268,7 @@ def decode_body(body: bytes) -> tuple[str, int, str, object]:
     fields = _PAYLOAD[stream]
     if type(payload) is not list or len(payload) != len(fields):
         raise _malformed(f"expected {len(fields)} payload fields for {stream}")
-    values = {"seq": _int(seq, 0), "sent_ns": _int(sent_ns)}
+    values: dict[str, Any] = {"seq": _int(seq, 0), "sent_ns": _int(sent_ns)}
     for (name, annotation), value in zip(fields, payload, strict=True):
         if annotation == "int":
             values[name] = _int(value, -1) if name in _SIGNED_SEQ else _int(value)
@@ -266,6 +294,7 @@ class ReplayWindow:
         return offset < WINDOW and not (self.bitmap >> offset) & 1
 
     def accept(self, seq: int) -> None:
+        """Mark seq accepted, sliding the window forward if it is the newest."""
         if seq > self.highest:
             shift = seq - self.highest
             self.bitmap = ((self.bitmap << shift) | 1) & ((1 << WINDOW) - 1) if shift < WINDOW else 1
@@ -283,11 +312,19 @@ class _StreamState:
         self.newest_sent_ns: int | None = None
 
 
+class PeerClockView(Protocol):
+    """What the codec reads of a sender's clock estimate (a wiremote.nodes.clock.PeerClock)."""
+
+    @property
+    def synced(self) -> bool: ...
+    def to_local(self, peer_ns: int) -> int: ...
+
+
 class Codec:
     """One node's end of the protocol: encodes what it sends, checks what it receives.
 
-    `clocks` maps a sender's name to an object with `synced` and `to_local(peer_ns)`
-    (the node's PeerClocks); senders without one get only the clock-free checks.
+    `clocks` maps a sender's name to its clock estimate (the node's PeerClocks);
+    senders without one get only the clock-free checks.
     """
 
     def __init__(
@@ -295,7 +332,7 @@ class Codec:
         name: str,
         key: bytes,
         epoch: int = 0,
-        clocks: Mapping[str, object] | None = None,
+        clocks: Mapping[str, PeerClockView] | None = None,
         lifespan_ns: Mapping[str, int] | None = None,
     ):
         if name not in NODES:
@@ -304,7 +341,7 @@ class Codec:
             raise ValueError(f"key too short: {len(key)} bytes, need at least {MIN_KEY_BYTES}")
         self.name = name
         self.epoch = epoch
-        self.clocks = clocks if clocks is not None else {}
+        self.clocks: Mapping[str, PeerClockView] = clocks if clocks is not None else {}
         self.lifespan_ns = dict(LIFESPAN_NS) | dict(lifespan_ns or {})
         self._key = key
         self._streams: dict[tuple[str, str], _StreamState] = {}
@@ -318,14 +355,15 @@ class Codec:
     def _mac(self, body: bytes) -> bytes:
         return hmac.new(self._key, body, hashlib.sha256).digest()
 
-    def encode(self, message) -> bytes:
+    def encode(self, message: Message) -> bytes:
+        """The datagram for `message`: body and MAC; ValueError if over MAX_DATAGRAM_BYTES."""
         body = encode_body(self.name, self.epoch, message)
         data = body + self._mac(body)
         if len(data) > MAX_DATAGRAM_BYTES:  # local misuse, not remote misbehaviour
             raise ValueError(f"{type(message).__name__} encodes to {len(data)} bytes > {MAX_DATAGRAM_BYTES}")
         return data
 
-    def decode(self, data: bytes, now_ns: int) -> tuple[str, object]:
+    def decode(self, data: bytes, now_ns: int) -> tuple[str, Message]:
         """(sender, message), or ProtocolError with the reason (also counted in `rejected`)."""
         try:
             result = self._decode(data, now_ns)
@@ -335,7 +373,7 @@ class Codec:
         self.accepted += 1
         return result
 
-    def _decode(self, data: bytes, now_ns: int) -> tuple[str, object]:
+    def _decode(self, data: bytes, now_ns: int) -> tuple[str, Message]:
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise _malformed("not bytes")
         size = len(data)

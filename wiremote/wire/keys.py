@@ -9,6 +9,8 @@ from collections.abc import Mapping
 
 from wiremote.wire.codec import INSECURE_KEY, MIN_KEY_BYTES
 
+__all__ = ["KeyMissing", "load_key"]
+
 
 def load_key(key_file: str | None, environ: Mapping[str, str], insecure: bool) -> bytes:
     """The shared key: --key-file, else $WIREMOTE_KEY_FILE, else $WIREMOTE_KEY; raises KeyMissing."""

@@ -25,12 +25,16 @@ always past 2**32 ns; a `clocks.*.offset_s` of 5 s or more removes the differenc
 from __future__ import annotations
 
 import dataclasses
+from typing import Final
 
+from wiremote.nodes.messages import Message
 from wiremote.wire.codec import MAC_BYTES, STREAM_OF, STREAMS
+
+__all__ = ["REALTIME_EPOCH", "array_header_bytes", "datagram_bytes", "int_bytes"]
 
 # The services' default epoch is the wall clock in ns (services/base.py), which
 # msgpack packs as a uint64 like any value of 2**32 and above.
-REALTIME_EPOCH = 1 << 62
+REALTIME_EPOCH: Final = 1 << 62
 
 # Per field annotation: how its value is sized.
 _FLOAT, _INT, _FLOATS, _INTS, _APPLIED = range(5)
@@ -72,7 +76,7 @@ def _str_bytes(text: str) -> int:
     return 1 + n if n < 32 else 2 + n if n < 0x100 else 3 + n
 
 
-def _layout(cls: type) -> tuple[int, tuple[tuple[str, int], ...]]:
+def _layout(cls: type[Message]) -> tuple[int, tuple[tuple[str, int], ...]]:
     """(the bytes that do not depend on the values, the fields whose size does)."""
     stream = STREAM_OF[cls]
     payload = [
@@ -93,7 +97,7 @@ _LAYOUT = {cls: _layout(cls) for cls in STREAMS.values()}
 _SENDER_BYTES: dict[str, int] = {}
 
 
-def datagram_bytes(sender: str, message, epoch: int = REALTIME_EPOCH) -> int:
+def datagram_bytes(sender: str, message: Message, epoch: int = REALTIME_EPOCH) -> int:
     """The length of the datagram `Codec(sender, key, epoch).encode(message)` would give."""
     fixed, fields = _LAYOUT[type(message)]
     name = _SENDER_BYTES.get(sender)
