@@ -274,6 +274,8 @@ def run(config: Config, out: str | None, as_json: bool, metrics_base_port: int |
         for s, handler in previous.items():
             signal.signal(s, handler)
     facts = {"interrupted": True} if interrupted else {}
+    # start() returned, so it set go_ns; stop() set end_ns.
+    assert system.go_ns is not None and system.end_ns is not None
     summary = realtime_summary(
         config, directory, system.go_ns, system.end_ns, time.perf_counter() - wall_start, **facts
     )

@@ -157,11 +157,11 @@ class Schedule:
             while k * repeat < duration_s and k < 10_000:
                 faults += [Fault(**{**f.__dict__, "name": f.name, "at_s": f.at_s + k * repeat}) for f in base]
                 k += 1
-        faults = tuple(sorted((f for f in faults if f.end_s < duration_s), key=lambda f: f.at_s))
-        for a, b in zip(faults, faults[1:], strict=False):
+        ordered = tuple(sorted((f for f in faults if f.end_s < duration_s), key=lambda f: f.at_s))
+        for a, b in zip(ordered, ordered[1:], strict=False):
             if b.at_s < a.end_s:
                 raise ScheduleError(f"{b.name!r} at {b.at_s} s starts before {a.name!r} ends")
-        return cls(faults, float(tree.get("recovery_threshold_mm", 0) or 0))
+        return cls(ordered, float(tree.get("recovery_threshold_mm", 0) or 0))
 
 
 # --- the control API and /proc --------------------------------------------------------------------
@@ -242,6 +242,7 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     wall0 = time.perf_counter()
     with system:
         go = system.go_ns
+        assert go is not None  # set by start(), which entering the system runs
         boundaries.append((0.0, proxy_stats()))
         next_sample = 0.0
         while True:
