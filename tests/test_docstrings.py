@@ -14,9 +14,16 @@ from types import ModuleType
 import pytest
 
 # The packages (or single modules) held to the rule.
-DOCUMENTED = ["wiremote.topology", "wiremote.model", "netem"]
-# Held to it once their current rewrite lands: move a name from here to DOCUMENTED.
-DOCUMENTED_LATER = ["wiremote.nodes", "wiremote.wire", "wiremote.sim"]
+DOCUMENTED = [
+    "wiremote.topology",
+    "wiremote.model",
+    "wiremote.nodes",
+    "wiremote.wire",
+    "wiremote.sim",
+    "netem",
+]
+# Held to it later: move a name from here to DOCUMENTED.
+DOCUMENTED_LATER: list[str] = []
 
 
 def _modules(name: str) -> list[ModuleType]:

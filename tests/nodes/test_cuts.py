@@ -41,6 +41,11 @@ from wiremote.nodes.cuts import CUTS, STAGE_PARTS, STEPS, Placement
 from wiremote.nodes.messages import (
     STAGE_MESSAGES,
     AppliedCommand,
+    CarriesObservation,
+    CarriesPrediction,
+    CarriesSlip,
+    CarriesTarget,
+    CarriesWheels,
     ModelledPose,
     Observation,
     PoseEstimate,
@@ -434,6 +439,22 @@ def test_a_stage_message_is_its_rows_parts_in_field_order():
     for row in CUTS:
         names = [f.name for f in dataclasses.fields(row.stage_message)]
         assert names == ["seq", "sent_ns", *(name for part in row.stage_parts for name in STAGE_PARTS[part])]
+
+
+def test_each_parts_protocol_declares_that_parts_fields():
+    # The nodes read a part through its Protocol: it must name exactly the part's fields.
+    protocols = {
+        "observation": CarriesObservation,
+        "prediction": CarriesPrediction,
+        "target": CarriesTarget,
+        "slip": CarriesSlip,
+        "wheels": CarriesWheels,
+    }
+    assert set(protocols) == set(STAGE_PARTS)
+    for part, protocol in protocols.items():
+        own = [name for name, member in vars(protocol).items() if isinstance(member, property)]
+        assert own == list(STAGE_PARTS[part]), part
+        assert all(isinstance(getattr(protocol, name), property) for name in ("seq", "sent_ns"))
 
 
 @given(st.one_of(st.integers(0, 5), st.integers(0, 5).map(str), st.sampled_from(["robot", "controller"])))

@@ -161,64 +161,92 @@ class Stamped(Protocol):
     """Any message: its sequence number and its sender's clock at sending (ns)."""
 
     @property
-    def seq(self) -> int: ...
+    def seq(self) -> int:
+        """Sequence number, per sender and stream."""
+
     @property
-    def sent_ns(self) -> int: ...
+    def sent_ns(self) -> int:
+        """The sender's clock at sending, ns."""
 
 
 class CarriesObservation(Stamped, Protocol):
     """A stage message with the camera's observation (part `observation`)."""
 
     @property
-    def obs_seq(self) -> int: ...
+    def obs_seq(self) -> int:
+        """The camera's sequence number of the observation."""
+
     @property
-    def capture_ns(self) -> int: ...
+    def capture_ns(self) -> int:
+        """When the camera captured it, the controller's clock, ns."""
+
     @property
-    def x_mm(self) -> float: ...
+    def x_mm(self) -> float:
+        """The observed (or estimated) position, mm."""
+
     @property
-    def y_mm(self) -> float: ...
+    def y_mm(self) -> float:
+        """The observed (or estimated) position, mm."""
+
     @property
-    def theta_rad(self) -> float: ...
+    def theta_rad(self) -> float:
+        """The observed (or estimated) heading, rad."""
 
 
 class CarriesPrediction(Stamped, Protocol):
     """A stage message with step 3's pose for `act_ns` (part `prediction`)."""
 
     @property
-    def act_ns(self) -> int: ...
+    def act_ns(self) -> int:
+        """When the robot is predicted to act on it, the controller's clock, ns."""
+
     @property
-    def x_mm(self) -> float: ...
+    def x_mm(self) -> float:
+        """The predicted position at act_ns, mm."""
+
     @property
-    def y_mm(self) -> float: ...
+    def y_mm(self) -> float:
+        """The predicted position at act_ns, mm."""
+
     @property
-    def theta_rad(self) -> float: ...
+    def theta_rad(self) -> float:
+        """The predicted heading at act_ns, rad."""
 
 
 class CarriesTarget(Stamped, Protocol):
     """A stage message with step 4's target point (part `target`)."""
 
     @property
-    def target_x_mm(self) -> float: ...
+    def target_x_mm(self) -> float:
+        """The target point on the path, mm."""
+
     @property
-    def target_y_mm(self) -> float: ...
+    def target_y_mm(self) -> float:
+        """The target point on the path, mm."""
 
 
 class CarriesSlip(Stamped, Protocol):
     """A stage message with step 2's per-bin mean wheel errors, mm/s (part `slip`)."""
 
     @property
-    def slip_left_mm_s(self) -> tuple[float, ...]: ...
+    def slip_left_mm_s(self) -> tuple[float, ...]:
+        """The left wheel's mean speed error per speed bin, mm/s."""
+
     @property
-    def slip_right_mm_s(self) -> tuple[float, ...]: ...
+    def slip_right_mm_s(self) -> tuple[float, ...]:
+        """The right wheel's mean speed error per speed bin, mm/s."""
 
 
 class CarriesWheels(Stamped, Protocol):
     """A stage message with step 5's commanded wheel speeds, mm/s (part `wheels`)."""
 
     @property
-    def left_mm_s(self) -> float: ...
+    def left_mm_s(self) -> float:
+        """The commanded left wheel speed, mm/s."""
+
     @property
-    def right_mm_s(self) -> float: ...
+    def right_mm_s(self) -> float:
+        """The commanded right wheel speed, mm/s."""
 
 
 # --- robot → controller -----------------------------------------------------------

@@ -316,8 +316,11 @@ class PeerClockView(Protocol):
     """What the codec reads of a sender's clock estimate (a wiremote.nodes.clock.PeerClock)."""
 
     @property
-    def synced(self) -> bool: ...
-    def to_local(self, peer_ns: int) -> int: ...
+    def synced(self) -> bool:
+        """Whether the estimate exists yet."""
+
+    def to_local(self, peer_ns: int) -> int:
+        """A time of the sender's clock in the receiver's, ns."""
 
 
 class Codec:
