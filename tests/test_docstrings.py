@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 import inspect
 import pkgutil
+import subprocess
+import sys
 from types import ModuleType
 
 import pytest
@@ -107,10 +109,52 @@ def test_the_rule_can_fail() -> None:
     assert not _documented(Record)
 
 
-def test_model_package_reexports_each_module_all() -> None:
-    import wiremote.model
+# The subpackages whose `__init__` re-exports each of its modules' `__all__`.
+REEXPORTING = [
+    "wiremote.model",
+    "wiremote.nodes",
+    "wiremote.wire",
+    "wiremote.config",
+    "wiremote.sim",
+    "wiremote.runs",
+    "wiremote.analysis",
+]
 
-    modules = [m for m in _modules("wiremote.model") if m is not wiremote.model]
-    expected = sorted(name for m in modules for name in m.__all__)
-    assert sorted(wiremote.model.__all__) == expected
-    assert all(getattr(wiremote.model, name) is getattr(m, name) for m in modules for name in m.__all__)
+
+@pytest.mark.parametrize("package", REEXPORTING)
+def test_package_reexports_each_module_all(package: str) -> None:
+    root = importlib.import_module(package)
+    modules = [m for m in _modules(package) if m is not root]
+    assert all(hasattr(m, "__all__") for m in modules)
+    expected = {name for m in modules for name in m.__all__}
+    assert len(root.__all__) == len(set(root.__all__)), "a name listed twice"
+    assert set(root.__all__) == expected
+    assert all(getattr(root, name) is getattr(m, name) for m in modules for name in m.__all__)
+
+
+@pytest.mark.parametrize(
+    ("package", "module"),
+    [
+        ("wiremote.nodes", "messages"),
+        ("wiremote.config", "schema"),
+        ("wiremote.runs", "layout"),
+        ("wiremote.analysis", "metrics"),
+    ],
+)
+def test_a_lazy_package_loads_only_the_module_imported(package: str, module: str) -> None:
+    root = importlib.import_module(package)
+    exported = [name for names in root._EXPORTS.values() for name in names]
+    assert sorted(exported) == sorted(root.__all__)
+    # A fresh interpreter: the package and one of its modules load none of its other modules.
+    code = (
+        f"import sys, {package}.{module}; "
+        f"print(' '.join(sorted(m for m in sys.modules if m.startswith('{package}.'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [f"{package}.{module}"]
+
+
+def test_importing_every_package_loads_no_plotting() -> None:
+    code = "import sys; import " + ", ".join(REEXPORTING) + "; print('matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

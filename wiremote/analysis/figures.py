@@ -17,6 +17,15 @@ from wiremote.config import build
 from wiremote.runs.reader import RunData, SweepData
 from wiremote.topology import DISPLAY_ORDER, FORWARD_OF, WIRELESS_LINK
 
+__all__ = [
+    "DPI",
+    "deviation_figure",
+    "link_delay_figure",
+    "path_figure",
+    "sweep_figure",
+    "wheels_figure",
+]
+
 DPI = 110
 
 

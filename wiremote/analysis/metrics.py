@@ -11,6 +11,19 @@ from wiremote.nodes import events as ev
 from wiremote.nodes.messages import STAGE_MESSAGES
 from wiremote.nodes.pipeline import Placement
 
+__all__ = [
+    "REJECT_REASONS",
+    "STAGE_NAMES",
+    "age_summary",
+    "architecture_name",
+    "deviation_series",
+    "deviation_summary",
+    "link_summary",
+    "rejected_summary",
+    "robot_summary",
+    "sender_summary",
+]
+
 STAGE_NAMES = {cls.__name__ for cls in STAGE_MESSAGES}
 REJECT_REASONS = ("malformed", "auth", "replay", "stale")
 

@@ -11,6 +11,10 @@ import numpy as np
 
 from wiremote.analysis import metrics as m
 
+__all__ = [
+    "period_delay_figure",
+]
+
 
 def _stage(record) -> tuple[np.ndarray, np.ndarray]:
     kinds = np.asarray(record.kind)

@@ -18,6 +18,13 @@ from wiremote.runs.reader import RunData, from_sim
 from wiremote.sim.simulator import SimResult
 from wiremote.topology import NODES, WIRELESS_LINK
 
+__all__ = [
+    "deviation_of",
+    "format_table",
+    "sim_summary",
+    "summarise",
+]
+
 _STAGE = list(m.STAGE_NAMES)
 
 

@@ -45,6 +45,31 @@ import numpy as np
 from wiremote.config.schema import ConfigError, _toml_value, parse_override, resolve
 from wiremote.runs import layout
 
+__all__ = [
+    "DEFAULT_METRICS",
+    "FIXED_COLUMNS",
+    "GRID_PREFIX",
+    "META",
+    "RESULTS",
+    "ResultsTable",
+    "RunSpec",
+    "SweepError",
+    "SweepOutcome",
+    "cell_summaries",
+    "cells",
+    "flatten_summary",
+    "format_cells",
+    "mean_ci95",
+    "parse_grid",
+    "plan",
+    "row_of",
+    "run_key",
+    "run_one",
+    "run_seed",
+    "run_sweep",
+    "value_text",
+]
+
 RESULTS = layout.SWEEP_RESULTS
 META = layout.SWEEP_META
 FIXED_COLUMNS = ("repeat", "seed")

@@ -28,6 +28,23 @@ from wiremote.nodes.robot import RobotNode
 from wiremote.nodes.strategies import SendStrategy, make_strategy
 from wiremote.topology import LINKS
 
+__all__ = [
+    "BUILD_ERRORS",
+    "STREAMS",
+    "camera_node",
+    "check",
+    "clock_spec",
+    "controller_node",
+    "link_model",
+    "link_models",
+    "path",
+    "rngs",
+    "robot_node",
+    "robot_params",
+    "strategy",
+    "world",
+]
+
 # Independent random streams per purpose, all from the run's seed.
 STREAMS = ("world", "camera", *LINKS)
 

@@ -19,6 +19,28 @@ from typing import Any
 from netem import ProfileError, parse_profile
 from wiremote.topology import FORWARD_OF
 
+__all__ = [
+    "DAY_S",
+    "MAX_INTERVAL_S",
+    "MAX_LENGTH_MM",
+    "MAX_LINK_BYTES",
+    "MAX_LINK_LIMIT",
+    "MAX_LINK_SCALE",
+    "MAX_LINK_TIME_MS",
+    "MAX_PERIOD_MS",
+    "MAX_SPEED_MM_S",
+    "MIN_LINK_RATE_BIT_S",
+    "SCHEMA",
+    "Config",
+    "ConfigError",
+    "Key",
+    "default_toml",
+    "flatten",
+    "parse_override",
+    "resolve",
+    "unflatten",
+]
+
 
 class ConfigError(ValueError):
     """A configuration value the run cannot use; `key` is the dotted key (or the file) at fault."""
@@ -196,9 +218,7 @@ SCHEMA: dict[str, Key] = {
     ),
     "trajectory.file": Key("", text, "CSV of x_mm,y_mm waypoints (kind = csv)"),
     "trajectory.closed": Key(False, boolean, "polyline/csv: close the loop"),
-    "robot.wheel_base_mm": Key(
-        14.0, number(0, 1000, low_open=True), "W, distance between the wheels (mm)"
-    ),
+    "robot.wheel_base_mm": Key(14.0, number(0, 1000, low_open=True), "W, distance between the wheels (mm)"),
     "robot.alpha_mm_s": Key(
         271.0, number(0, MAX_SPEED_MM_S, low_open=True), "α, the control law's speed (mm/s)"
     ),
@@ -242,9 +262,7 @@ SCHEMA: dict[str, Key] = {
     "slip.prior_sd_mm_s": Key(
         [2.72, 19.3], numbers(item=number(0, MAX_SPEED_MM_S)), "sd of the prior per bin (mm/s)"
     ),
-    "learner.interval_s": Key(
-        1.0, number(0.001, MAX_INTERVAL_S), "observations per slip estimate (s)"
-    ),
+    "learner.interval_s": Key(1.0, number(0.001, MAX_INTERVAL_S), "observations per slip estimate (s)"),
     "learner.forgetting": Key(0.2, number(0, 1), "smallest weight of a new slip estimate"),
     "learner.prior_weight": Key(2.0, number(0, 1e6), "the prior counts as this many estimates"),
     "controller.delay_predictor": Key(
@@ -299,9 +317,7 @@ for _node in ("camera", "controller", "robot"):
     SCHEMA[f"clocks.{_node}.offset_s"] = Key(
         0.0, number(-1e6, 1e6), f"{_node} clock offset from true time (s)"
     )
-    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(
-        0.0, number(-1000, 1000), f"{_node} clock drift (ppm)"
-    )
+    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(0.0, number(-1000, 1000), f"{_node} clock drift (ppm)")
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:

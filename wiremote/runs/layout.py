@@ -20,6 +20,29 @@ A sweep directory holds `results.csv` (a row per run) and `sweep.json`.
 
 from __future__ import annotations
 
+__all__ = [
+    "CONFIG",
+    "GROUND_TRUTH",
+    "INCARNATIONS",
+    "LINKS",
+    "LINKS_COLUMNS",
+    "LINK_DROPS",
+    "LINK_DROPS_COLUMNS",
+    "OLD_GROUND_TRUTH",
+    "POSE_COLUMNS",
+    "REALTIME_TRUTH_COLUMNS",
+    "RESULT",
+    "RUN_FACTS",
+    "RX_COLUMNS",
+    "SIM_TRUTH_COLUMNS",
+    "SOAK_REPORT",
+    "SWEEP_META",
+    "SWEEP_RESULTS",
+    "TX_COLUMNS",
+    "node_file",
+    "stats_file",
+]
+
 CONFIG = "config.toml"
 RESULT = "result.json"
 RUN_FACTS = "run.json"

@@ -17,6 +17,14 @@ import tomli_w
 from wiremote.runs import layout
 from wiremote.sim.simulator import SimResult
 
+__all__ = [
+    "CsvLog",
+    "write_events",
+    "write_facts",
+    "write_result",
+    "write_sim_run",
+]
+
 
 class CsvLog:
     """Append-only CSV with whole-line writes (os.write of complete lines)."""
