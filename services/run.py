@@ -302,6 +302,8 @@ def run(
         for s, handler in previous.items():
             signal.signal(s, handler)
     facts = {"interrupted": True} if interrupted else {}
+    # start() returned, so it set go_ns; stop() set end_ns.
+    assert system.go_ns is not None and system.end_ns is not None
     summary = realtime_summary(
         config, directory, system.go_ns, system.end_ns, time.perf_counter() - wall_start, **facts
     )

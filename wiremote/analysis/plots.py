@@ -11,6 +11,10 @@ import numpy as np
 
 from wiremote.analysis import metrics as m
 
+__all__ = [
+    "period_delay_figure",
+]
+
 
 def _stage(record) -> tuple[np.ndarray, np.ndarray]:
     kinds = np.asarray(record.kind)
@@ -42,13 +46,13 @@ def period_delay_figure(records: dict, path: str | Path, title: str = "", window
                 t.append(b * 1e-9)
                 period.append(np.diff(sent[sel]).mean() * 1e-6)
                 delay.append((released[ok] - sent[ok]).mean() * 1e-6)
-        period, delay = np.asarray(period), np.asarray(delay)
-        ax.plot(t, period, label="period")
-        ax.plot(t, delay, label="delay")
-        ax.plot(t, period + delay, label="period + delay", lw=1.8)
+        period_ms, delay_ms = np.asarray(period), np.asarray(delay)
+        ax.plot(t, period_ms, label="period")
+        ax.plot(t, delay_ms, label="delay")
+        ax.plot(t, period_ms + delay_ms, label="period + delay", lw=1.8)
         ax.set_ylabel("ms")
         ax.set_title(label, fontsize=9, loc="left")
-        ax.set_ylim(0, max(1.0, float(np.percentile(period + delay, 98)) * 1.3))
+        ax.set_ylim(0, max(1.0, float(np.percentile(period_ms + delay_ms, 98)) * 1.3))
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8, ncol=3, loc="upper right")
     axes[-1, 0].set_xlabel("send time (s)")

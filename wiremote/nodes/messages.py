@@ -13,6 +13,30 @@ each carries, and in which field order, is the table in wiremote.nodes.cuts).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final, Protocol, TypeAlias
+
+__all__ = [
+    "STAGE_MESSAGES",
+    "AppliedCommand",
+    "CarriesObservation",
+    "CarriesPrediction",
+    "CarriesSlip",
+    "CarriesTarget",
+    "CarriesWheels",
+    "Message",
+    "ModelledPose",
+    "Observation",
+    "PoseEstimate",
+    "PredictedPose",
+    "RelayedObservation",
+    "RobotStatus",
+    "StageMessage",
+    "Stamped",
+    "SyncReply",
+    "SyncRequest",
+    "TargetedPose",
+    "WheelCommand",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +135,13 @@ class WheelCommand:
     right_mm_s: float
 
 
-STAGE_MESSAGES = (
+# Any stage message: what the controller sends the robot at some cut.
+StageMessage: TypeAlias = (
+    RelayedObservation | PoseEstimate | ModelledPose | PredictedPose | TargetedPose | WheelCommand
+)
+
+# Indexed by cut.
+STAGE_MESSAGES: Final[tuple[type[StageMessage], ...]] = (
     RelayedObservation,
     PoseEstimate,
     ModelledPose,
@@ -119,6 +149,104 @@ STAGE_MESSAGES = (
     TargetedPose,
     WheelCommand,
 )
+
+
+# --- the parts of a stage message (wiremote.nodes.cuts.STAGE_PARTS), as types ------------
+# A node reads a stage message by its cut's row, not by its class: these say which
+# fields a message carrying a part has (tests/nodes/test_cuts.py checks them against
+# STAGE_PARTS). Read-only properties, so the frozen dataclasses match them.
+
+
+class Stamped(Protocol):
+    """Any message: its sequence number and its sender's clock at sending (ns)."""
+
+    @property
+    def seq(self) -> int:
+        """Sequence number, per sender and stream."""
+
+    @property
+    def sent_ns(self) -> int:
+        """The sender's clock at sending, ns."""
+
+
+class CarriesObservation(Stamped, Protocol):
+    """A stage message with the camera's observation (part `observation`)."""
+
+    @property
+    def obs_seq(self) -> int:
+        """The camera's sequence number of the observation."""
+
+    @property
+    def capture_ns(self) -> int:
+        """When the camera captured it, the controller's clock, ns."""
+
+    @property
+    def x_mm(self) -> float:
+        """The observed (or estimated) position, mm."""
+
+    @property
+    def y_mm(self) -> float:
+        """The observed (or estimated) position, mm."""
+
+    @property
+    def theta_rad(self) -> float:
+        """The observed (or estimated) heading, rad."""
+
+
+class CarriesPrediction(Stamped, Protocol):
+    """A stage message with step 3's pose for `act_ns` (part `prediction`)."""
+
+    @property
+    def act_ns(self) -> int:
+        """When the robot is predicted to act on it, the controller's clock, ns."""
+
+    @property
+    def x_mm(self) -> float:
+        """The predicted position at act_ns, mm."""
+
+    @property
+    def y_mm(self) -> float:
+        """The predicted position at act_ns, mm."""
+
+    @property
+    def theta_rad(self) -> float:
+        """The predicted heading at act_ns, rad."""
+
+
+class CarriesTarget(Stamped, Protocol):
+    """A stage message with step 4's target point (part `target`)."""
+
+    @property
+    def target_x_mm(self) -> float:
+        """The target point on the path, mm."""
+
+    @property
+    def target_y_mm(self) -> float:
+        """The target point on the path, mm."""
+
+
+class CarriesSlip(Stamped, Protocol):
+    """A stage message with step 2's per-bin mean wheel errors, mm/s (part `slip`)."""
+
+    @property
+    def slip_left_mm_s(self) -> tuple[float, ...]:
+        """The left wheel's mean speed error per speed bin, mm/s."""
+
+    @property
+    def slip_right_mm_s(self) -> tuple[float, ...]:
+        """The right wheel's mean speed error per speed bin, mm/s."""
+
+
+class CarriesWheels(Stamped, Protocol):
+    """A stage message with step 5's commanded wheel speeds, mm/s (part `wheels`)."""
+
+    @property
+    def left_mm_s(self) -> float:
+        """The commanded left wheel speed, mm/s."""
+
+    @property
+    def right_mm_s(self) -> float:
+        """The commanded right wheel speed, mm/s."""
 
 
 # --- robot → controller -----------------------------------------------------------
@@ -156,15 +284,22 @@ class RobotStatus:
 
 @dataclass(frozen=True, slots=True)
 class SyncRequest:
+    """Any node → a peer: asks for the peer's clock (t1 = `sent_ns`, the requester's clock)."""
+
     seq: int
     sent_ns: int  # t1, requester's clock
 
 
 @dataclass(frozen=True, slots=True)
 class SyncReply:
+    """The peer's answer: t2 (received) and t3 (`sent_ns`) in its clock, t1 echoed."""
+
     seq: int
     sent_ns: int  # t3, replier's clock
     request_seq: int
     request_sent_ns: int  # t1, echoed
     request_received_ns: int  # t2, replier's clock
 
+
+# Any message that crosses a link (the codec's streams).
+Message: TypeAlias = Observation | StageMessage | RobotStatus | SyncRequest | SyncReply
