@@ -26,9 +26,54 @@ def _quantiles(values, scale: float = 1.0) -> dict[str, float | None]:
     }
 
 
+# How far the along-path position may move between two samples beyond the robot's top speed times
+# the time between them: the projection runs ahead of the robot on the inside of a curve, and a
+# real-time run's ticks are late by a little.
+TRACK_MARGIN_MM = 10.0
+# A run whose progress is below this share of the ideal run's is flagged in every table.
+PROGRESS_FLAG_RATIO = 0.9
+
+
+def tracking_series(
+    path: ReferencePath, t_s: np.ndarray, x_mm: np.ndarray, y_mm: np.ndarray, max_speed_mm_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(along-path position, cross-track deviation) of each true position, projected monotonically.
+
+    The search window of each sample is the distance the robot can cover since the previous one
+    at its top wheel speed, plus TRACK_MARGIN_MM (ReferencePath.track)."""
+    t = np.asarray(t_s, dtype=float)
+    window_mm = max_speed_mm_s * np.diff(t, prepend=t[:1]) + TRACK_MARGIN_MM
+    return path.track(np.column_stack([x_mm, y_mm]), window_mm)
+
+
 def deviation_series(path: ReferencePath, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
-    """Cross-track distance of each true position from the reference path."""
+    """Distance of each true position from the nearest point of the whole path (not monotonic)."""
     return path.cross_track_mm(np.column_stack([x_mm, y_mm]))
+
+
+def progress_summary(
+    t_s: np.ndarray, s_mm: np.ndarray, warmup_s: float, path: ReferencePath, ideal_mm: float | None
+) -> dict:
+    """Along-path distance covered after warm-up (mm), its rate (mm/s), laps of a closed path,
+    and the ratio to the ideal run's distance; `flagged` when that ratio is below PROGRESS_FLAG_RATIO."""
+    t = np.asarray(t_s, dtype=float)
+    keep = t >= warmup_s
+    if keep.sum() < 2:
+        distance, rate = None, None
+    else:
+        s, tk = np.asarray(s_mm)[keep], t[keep]
+        distance = float(s[-1] - s[0])
+        span = float(tk[-1] - tk[0])
+        rate = distance / span if span > 0 else None
+    ratio = distance / ideal_mm if distance is not None and ideal_mm else None
+    return {
+        "distance_mm": distance,
+        "rate_mm_s": rate,
+        "laps": distance / path.length_mm if distance is not None and path.closed else None,
+        "ideal_mm": ideal_mm,
+        "ratio": ratio,
+        "flagged": ratio is not None and ratio < PROGRESS_FLAG_RATIO,
+    }
 
 
 def deviation_summary(t_s: np.ndarray, deviation_mm: np.ndarray, warmup_s: float) -> dict:
@@ -63,18 +108,55 @@ def link_summary(sent_ns, released_ns, dropped: dict[str, int]) -> dict:
     }
 
 
+def _mean_interval_ms(arrived_ns) -> float | None:
+    """Mean interval between deliveries (ms): their span over their count less one."""
+    a = np.asarray(arrived_ns, dtype=float)
+    return float((a.max() - a.min()) / (len(a) - 1) * 1e-6) if len(a) > 1 else None
+
+
 def sender_summary(strategy: str, sent_ns, delay_ms) -> dict:
-    """period + delay of the wireless stream: its mean send period plus its mean one-way delay."""
+    """period + delay of the wireless stream as its sender measured it.
+
+    `delay_ms` is the one-way delay of each message sent (NaN: lost). `period_plus_delay_ms` is the
+    mean interval between deliveries (in the sender's clock: send time + delay) plus the mean delay
+    of the delivered messages: the stream's mean peak age when it is in order, with every lost
+    message lengthening the interval it falls in. `mean_period_ms` is the mean send period."""
     sent = np.asarray(sent_ns, dtype=np.int64)
+    delay_all = np.asarray(delay_ms, dtype=float)
+    delivered = ~np.isnan(delay_all) if len(delay_all) == len(sent) else np.zeros(len(sent), bool)
     period = float(np.diff(sent).mean() * 1e-6) if len(sent) > 1 else None
-    delay = float(np.mean(delay_ms)) if len(delay_ms) else None
+    delays = delay_all[delivered]
+    delay = float(delays.mean()) if len(delays) else None
+    interval = _mean_interval_ms(sent[delivered] + delays * 1e6)
     return {
         "strategy": strategy,
         "messages": len(sent),
+        "delivered": int(delivered.sum()),
         "mean_period_ms": period,
+        "mean_interval_ms": interval,
         "mean_delay_ms": delay,
-        "period_plus_delay_ms": period + delay if period is not None and delay is not None else None,
+        "period_plus_delay_ms": interval + delay if interval is not None and delay is not None else None,
     }
+
+
+def stream_summary(sent_ns, released_ns) -> dict:
+    """What the receiver of a periodic stream saw, in true time: messages sent, delivered and lost,
+    the mean interval between deliveries, the mean delay of those delivered, and the age of the
+    freshest delivered message (age_summary). `period_plus_delay_ms` = interval + delay."""
+    sent = np.asarray(sent_ns, dtype=np.int64)
+    released = np.asarray(released_ns, dtype=np.int64)
+    ok = released >= 0
+    delays = (released[ok] - sent[ok]) * 1e-6
+    interval = _mean_interval_ms(released[ok])
+    delay = float(delays.mean()) if len(delays) else None
+    return {
+        "sent": len(sent),
+        "delivered": int(ok.sum()),
+        "lost": int(len(sent) - ok.sum()),
+        "mean_interval_ms": interval,
+        "mean_delay_ms": delay,
+        "period_plus_delay_ms": interval + delay if interval is not None and delay is not None else None,
+    } | age_summary(sent, released)
 
 
 def robot_summary(robot_events: list) -> dict:

@@ -11,19 +11,35 @@ from __future__ import annotations
 import numpy as np
 
 from wiremote.analysis import metrics as m
+from wiremote.analysis.ideal import ideal_distance_mm
 from wiremote.config import build
 from wiremote.nodes import events as ev
+from wiremote.nodes.messages import RobotStatus
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs.reader import RunData, from_sim
 from wiremote.sim.simulator import SimResult
-from wiremote.topology import NODES, WIRELESS_LINK
+from wiremote.topology import NODES, REVERSE_OF, WIRELESS_LINK
 
-_STAGE = list(m.STAGE_NAMES)
+# The periodic streams over the wireless link whose age of information the summary reports:
+# name → (link, message types).
+STREAMS = {
+    "stage": (WIRELESS_LINK, sorted(m.STAGE_NAMES)),
+    "status": (REVERSE_OF[WIRELESS_LINK], [RobotStatus.__name__]),
+}
+
+
+def tracking_of(run: RunData) -> tuple[np.ndarray, np.ndarray]:
+    """(along-path position, cross-track deviation) of the run's true path at every robot tick (mm),
+    projected monotonically (metrics.tracking_series)."""
+    c, truth = run.config, run.truth
+    return m.tracking_series(
+        build.path(c), truth["t_s"], truth["x_mm"], truth["y_mm"], c["robot.max_wheel_speed_mm_s"]
+    )
 
 
 def deviation_of(run: RunData) -> np.ndarray:
-    """Cross-track deviation of the run's true path at every robot tick (mm)."""
-    return m.deviation_series(build.path(run.config), run.truth["x_mm"], run.truth["y_mm"])
+    """Cross-track deviation of the run's true path at every robot tick (mm), projected monotonically."""
+    return tracking_of(run)[1]
 
 
 def summarise(run: RunData) -> dict:
@@ -46,22 +62,27 @@ def summarise(run: RunData) -> dict:
             sent, released = s.sent_ns[keep], s.released_ns[keep]
         links[name] = m.link_summary(sent, released, s.dropped)
     sender = m.sender_summary(c["sender.strategy"], [], []) | m.age_summary([], [])
-    stream = run.links.get(WIRELESS_LINK)
-    if stream is not None:
-        is_stage = np.isin(stream.kind, _STAGE) if len(stream.kind) else np.zeros(0, bool)
-        in_window = measured[WIRELESS_LINK]
-        if in_window is not None:
-            is_stage &= in_window
-        sent, released = stream.sent_ns[is_stage], stream.released_ns[is_stage]
+    streams = {}
+    for name, (link, kinds) in STREAMS.items():
+        series = run.links.get(link)
+        if series is None:
+            continue
+        of_stream = np.isin(series.kind, kinds) if len(series.kind) else np.zeros(0, bool)
+        if measured[link] is not None:
+            of_stream &= measured[link]
+        sent, released = series.sent_ns[of_stream], series.released_ns[of_stream]
+        streams[name] = {"link": link} | m.stream_summary(sent, released)
+        if name != "stage":
+            continue
         if run.sender_estimate is None:
-            delivered = released >= 0
-            delay_ms = (released[delivered] - sent[delivered]) * 1e-6
             own_sent = sent
+            delay_ms = np.where(released >= 0, (released - sent) * 1e-6, np.nan)
         else:
-            own_sent = run.sender_estimate.sent_ns[is_stage]
-            estimate = run.sender_estimate.delay_ms[is_stage]
-            delay_ms = estimate[~np.isnan(estimate)]
+            own_sent = run.sender_estimate.sent_ns[of_stream]
+            delay_ms = run.sender_estimate.delay_ms[of_stream]
         sender = m.sender_summary(c["sender.strategy"], own_sent, delay_ms) | m.age_summary(sent, released)
+    s_mm, deviation_mm = tracking_of(run)
+    path = build.path(c)
     summary = {
         "architecture": placement.name,
         "cut": placement.cut,
@@ -69,9 +90,11 @@ def summarise(run: RunData) -> dict:
         "duration_s": c["duration_s"],
         "wall_s": run.wall_s,
         "mode": run.mode,
-        "deviation_mm": m.deviation_summary(truth["t_s"], deviation_of(run), c["warmup_s"]),
+        "deviation_mm": m.deviation_summary(truth["t_s"], deviation_mm, c["warmup_s"]),
+        "progress": m.progress_summary(truth["t_s"], s_mm, c["warmup_s"], path, ideal_distance_mm(c)),
         "links": links,
         "sender": sender,
+        "streams": streams,
         "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
         "rejected": m.rejected_summary({node: run.events(node, ev.Rejected) for node in NODES}),
     }
@@ -115,11 +138,19 @@ def format_table(summary: dict) -> str:
         f"architecture       {summary['architecture']} (cut {summary['cut']}), seed {summary['seed']}, "
         f"{summary['duration_s']:g} s ({summary['mode']}, {summary['wall_s']:.2f} s wall)",
         f"deviation (mm)     mean {f(d['mean'])}  rms {f(d['rms'])}  p95 {f(d['p95'])}  max {f(d['max'])}",
-        f"sender             {s['strategy']}: period {f(s['mean_period_ms'])} ms + delay "
-        f"{f(s['mean_delay_ms'])} ms = {f(s['period_plus_delay_ms'])} ms",
+        progress_line(summary.get("progress")),
+        f"sender             {s['strategy']}: period {f(s['mean_period_ms'])} ms; delivered every "
+        f"{f(s.get('mean_interval_ms'))} ms + delay {f(s['mean_delay_ms'])} ms = "
+        f"{f(s['period_plus_delay_ms'])} ms",
         f"robot ticks        {summary['robot']['ticks']}, lateness p50 {f(r['p50'], '.3f')} "
         f"p99 {f(r['p99'], '.3f')} ms, watchdog stops {summary['robot']['watchdog_stops']}",
     ]
+    for name, st in summary.get("streams", {}).items():
+        lines.append(
+            f"stream {name:<11} {st['link']}: {st['delivered']}/{st['sent']} delivered ({st['lost']} lost), "
+            f"every {f(st['mean_interval_ms'])} ms, delay {f(st['mean_delay_ms'])} ms, "
+            f"age {f(st['mean_age_ms'])} ms, peak age {f(st['mean_peak_age_ms'])} ms"
+        )
     for name, link in summary["links"].items():
         q = link["delay_ms"]
         lines.append(
@@ -128,4 +159,29 @@ def format_table(summary: dict) -> str:
         )
     rejected = {k: v for k, v in summary["rejected"].items() if v}
     lines.append(f"rejected           {rejected or 'none'}")
+    if (summary.get("progress") or {}).get("flagged"):
+        lines.append(FLAG_LEGEND)
     return "\n".join(lines)
+
+
+FLAG_MARK = "!"
+FLAG_LEGEND = (
+    f"{FLAG_MARK} progress below {m.PROGRESS_FLAG_RATIO:g} of the ideal run's (no slip, noise or delay): "
+    "a low deviation here does not mean good tracking"
+)
+
+
+def progress_line(p: dict | None) -> str:
+    """The table line of a summary's progress block."""
+
+    def f(x, spec=".2f"):
+        return "—" if x is None else format(x, spec)
+
+    if not p:
+        return "progress           —"
+    laps = f"  laps {f(p['laps'])}" if p.get("laps") is not None else ""
+    mark = f" {FLAG_MARK}" if p.get("flagged") else ""
+    return (
+        f"progress           {f(p['distance_mm'], '.0f')} mm at {f(p['rate_mm_s'], '.1f')} mm/s{laps}  "
+        f"ratio to ideal {f(p['ratio'], '.3f')}{mark}"
+    )

@@ -1,4 +1,5 @@
-"""Reference paths, target selection (step 4) and the cross-track deviation metric.
+"""Reference paths, target selection (step 4) and the tracking metric (cross-track deviation and
+progress along the path, projected monotonically).
 
 Every path is a dense polyline with its arc length; shapes are sampled finely
 enough (≤ 1 mm) that the polyline's error is far below what we measure.
@@ -15,6 +16,7 @@ from pathlib import Path as FilePath
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
 
 from wiremote.model.kinematics import Pose
 
@@ -170,8 +172,103 @@ class ReferencePath:
             out[start : start + 2048] = np.sqrt((r * r).sum(axis=2).min(axis=1))
         return out
 
+    def track(
+        self, xy_mm: ArrayLike, window_mm: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Monotonic projection of a sampled trajectory: (along-path position, cross-track distance).
+
+        The first point takes the nearest vertex of the whole path; every later one the nearest
+        vertex whose arc length is within `window_mm` (a scalar, or one per point: how far the
+        robot can have moved since the previous point) of the previous point's, so that a point
+        near a crossing (the figure-eight) stays on its own branch and a robot's progress is read
+        continuously. Each point is then solved exactly on the segments around its vertex. The
+        along-path position is unwrapped on a closed path (it counts laps: L, 2L, …).
+
+        Vectorised: the global nearest vertex of every point comes from one k-d tree query; the
+        scan in order only checks that it lies within the window, and searches the window itself
+        (rarely: at a crossing, or far off the path) when it does not.
+        """
+        xy = np.asarray(xy_mm, dtype=float).reshape(-1, 2)
+        n = len(xy)
+        if n == 0:
+            return np.zeros(0), np.zeros(0)
+        window = np.broadcast_to(np.asarray(window_mm, dtype=float), (n,)).tolist()
+        vertices = len(self._xs) - 1 if self.closed else len(self._xs)
+        s_v = self.s_mm[:vertices]
+        length = self.length_mm
+        _, nearest = self._tree.query(xy)
+        near = nearest.tolist()
+        s_list = s_v.tolist()
+        chosen = [0] * n  # unwrapped vertex index: vertex + lap · vertices
+        k = near[0]
+        chosen[0] = k
+        s_prev = s_list[k]
+        for i in range(1, n):
+            k = near[i]
+            s_k = s_list[k]
+            if self.closed:
+                # The lap of the nearest vertex closest to the previous position.
+                lap_k = round((s_prev - s_k) / length)
+                s_k += lap_k * length
+            else:
+                lap_k = 0
+            if abs(s_k - s_prev) > window[i]:
+                k, lap_k, s_k = self._nearest_in_window(xy[i], s_prev, window[i], s_v, vertices)
+            chosen[i] = k + lap_k * vertices
+            s_prev = s_k
+        u = np.asarray(chosen, dtype=np.int64)
+        # Exact solution on the segments either side of the vertex (two more each way: a polyline's
+        # nearest point lies on a segment next to its nearest vertex, up to the sampling's rounding).
+        offsets = np.arange(-2, 2)
+        seg_u = u[:, None] + offsets  # (n, 4) unwrapped segment indices
+        segments = len(self.points_mm) - 1
+        if self.closed:
+            seg = seg_u % segments
+            lap_of = np.floor_divide(seg_u, segments)
+        else:
+            seg = np.clip(seg_u, 0, segments - 1)
+            lap_of = np.zeros_like(seg)
+        a = self.points_mm[seg]
+        d = self.points_mm[seg + 1] - a
+        seg2 = np.maximum((d * d).sum(axis=2), 1e-12)
+        f = np.clip(((xy[:, None, :] - a) * d).sum(axis=2) / seg2, 0.0, 1.0)
+        r = a + f[..., None] * d - xy[:, None, :]
+        d2 = (r * r).sum(axis=2)
+        best = d2.argmin(axis=1)
+        rows = np.arange(n)
+        seg_best = seg[rows, best]
+        s_mm = lap_of[rows, best] * length + self.s_mm[seg_best] + f[rows, best] * np.sqrt(seg2[rows, best])
+        return s_mm, np.sqrt(d2[rows, best])
+
+    def _nearest_in_window(
+        self, p: NDArray[np.float64], s_prev: float, window_mm: float, s_v: NDArray[np.float64], vertices: int
+    ) -> tuple[int, int, float]:
+        """(vertex, lap, unwrapped arc length) of the vertex nearest `p` within `window_mm` of s_prev."""
+        length = self.length_mm
+        if self.closed:
+            lap0 = math.floor(s_prev / length)
+            s_all = np.concatenate([s_v + (lap0 + j) * length for j in (-1, 0, 1)])
+            index = np.tile(np.arange(vertices), 3)
+            laps = np.repeat([lap0 - 1, lap0, lap0 + 1], vertices)
+        else:
+            s_all, index, laps = s_v, np.arange(vertices), np.zeros(vertices, dtype=np.int64)
+        inside = np.flatnonzero(np.abs(s_all - s_prev) <= window_mm)
+        if len(inside) == 0:  # a window narrower than the sampling: the vertex nearest s_prev
+            inside = np.array([int(np.abs(s_all - s_prev).argmin())])
+        pts = self.points_mm[index[inside]]
+        j = inside[int(((pts - p) ** 2).sum(axis=1).argmin())]
+        return int(index[j]), int(laps[j]), float(s_all[j])
+
+    @property
+    def _tree(self) -> cKDTree:
+        tree = self.__dict__.get("_kdtree")
+        if tree is None:
+            vertices = len(self.points_mm) - 1 if self.closed else len(self.points_mm)
+            tree = self.__dict__["_kdtree"] = cKDTree(self.points_mm[:vertices])
+        return tree
+
     def cross_track_brute_mm(self, xy_mm: ArrayLike) -> NDArray[np.float64]:
-        """The same by brute force over every segment (for tests)."""
+        """Distance to the nearest point of the whole path by brute force over every segment (tests)."""
         xy = np.asarray(xy_mm, dtype=float).reshape(-1, 2)
         a, d = self.points_mm[:-1], np.diff(self.points_mm, axis=0)
         seg2 = np.maximum((d * d).sum(axis=1), 1e-12)
