@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from wiremote.analysis.metrics import FLAG_MARK, PROGRESS_FLAG_RATIO
 from wiremote.analysis.summary import deviation_of
 from wiremote.analysis.sweep import mean_ci95
 from wiremote.config import build
@@ -43,6 +44,14 @@ def _deviation(run: RunData) -> dict[str, Any]:
     return (run.summary or {}).get("deviation_mm", {"rms": None})
 
 
+def _progress_text(run: RunData) -> str:
+    """', progress 0.98 of ideal' (with the flag mark when below the threshold), or ''."""
+    p = (run.summary or {}).get("progress") or {}
+    if p.get("ratio") is None:
+        return ""
+    return f", progress {p['ratio']:.2f} of ideal" + (f" {FLAG_MARK}" if p.get("flagged") else "")
+
+
 def path_figure(runs: list[RunData], labels: list[str], path: Path, title: str = "") -> Path:
     """The reference path and each run's true path, overlaid (the seed's result figure)."""
     plt = _plt()
@@ -52,7 +61,13 @@ def path_figure(runs: list[RunData], labels: list[str], path: Path, title: str =
     for run, label in zip(runs, labels, strict=True):
         t = run.truth["t_s"]
         after = t >= run.config["warmup_s"]
-        (line,) = ax.plot(run.truth["x_mm"][after], run.truth["y_mm"][after], lw=1.0, alpha=0.85, label=label)
+        (line,) = ax.plot(
+            run.truth["x_mm"][after],
+            run.truth["y_mm"][after],
+            lw=1.0,
+            alpha=0.85,
+            label=label + (f" ({_progress_text(run)[2:]})" if _progress_text(run) else ""),
+        )
         ax.plot(
             run.truth["x_mm"][~after], run.truth["y_mm"][~after], lw=0.8, alpha=0.35, color=line.get_color()
         )
@@ -75,12 +90,15 @@ def deviation_figure(runs: list[RunData], labels: list[str], path: Path) -> Path
     for run, label in zip(runs, labels, strict=True):
         d = deviation_of(run)
         rms = _deviation(run)["rms"]
-        suffix = f" (RMS {rms:.2f} mm)" if rms is not None else ""
+        suffix = f" (RMS {rms:.2f} mm{_progress_text(run)})" if rms is not None else ""
         ax.plot(run.truth["t_s"], d, lw=0.9, label=label + suffix)
     ax.axvspan(0, runs[0].config["warmup_s"], color="0.85", alpha=0.5, label="warm-up (not measured)")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("deviation from the path (mm)")
-    ax.set_title("Cross-track deviation over time", fontsize=10)
+    ax.set_title(
+        f"Cross-track deviation over time ({FLAG_MARK}: progress < {PROGRESS_FLAG_RATIO:g} of ideal)",
+        fontsize=10,
+    )
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper right")

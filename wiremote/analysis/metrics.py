@@ -32,6 +32,7 @@ def _quantiles(values, scale: float = 1.0) -> dict[str, float | None]:
 TRACK_MARGIN_MM = 10.0
 # A run whose progress is below this share of the ideal run's is flagged in every table.
 PROGRESS_FLAG_RATIO = 0.9
+FLAG_MARK = "!"  # beside a flagged run or sweep cell, explained by a legend line under the table
 
 
 def tracking_series(

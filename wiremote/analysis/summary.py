@@ -164,7 +164,7 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-FLAG_MARK = "!"
+FLAG_MARK = m.FLAG_MARK
 FLAG_LEGEND = (
     f"{FLAG_MARK} progress below {m.PROGRESS_FLAG_RATIO:g} of the ideal run's (no slip, noise or delay): "
     "a low deviation here does not mean good tracking"

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from wiremote.analysis.metrics import FLAG_MARK, PROGRESS_FLAG_RATIO
 from wiremote.config.schema import ConfigError, _toml_value, parse_override, resolve
 from wiremote.runs import layout
 
@@ -49,7 +50,9 @@ RESULTS = layout.SWEEP_RESULTS
 META = layout.SWEEP_META
 FIXED_COLUMNS = ("repeat", "seed")
 GRID_PREFIX = "grid."
-DEFAULT_METRICS = ("deviation_mm.rms", "deviation_mm.p95")
+DEFAULT_METRICS = ("deviation_mm.rms", "deviation_mm.p95", "progress.ratio")
+# The column a cell's flag reads: its runs' mean progress ratio to the ideal run.
+PROGRESS_RATIO = "progress.ratio"
 
 
 class SweepError(ValueError):
@@ -482,6 +485,9 @@ def cell_summaries(
         for name in metrics:
             mean, lo, hi = mean_ci95([_number(r.get(name, "")) for r in runs])
             entry["metrics"][name] = {"mean": mean, "ci95": [lo, hi]}
+        ratio, _, _ = mean_ci95([_number(r.get(PROGRESS_RATIO, "")) for r in runs])
+        entry["progress_ratio"] = ratio
+        entry["flagged"] = ratio is not None and ratio < PROGRESS_FLAG_RATIO
         out.append(entry)
     return out
 
@@ -496,6 +502,9 @@ def format_cells(summaries: list[dict]) -> str:
     def f(x):
         return "—" if x is None else f"{x:.2f}"
 
+    flagged = any(s.get("flagged") for s in summaries)
+    if flagged:
+        header.append("")
     body = []
     for s in summaries:
         cols = [*s["grid"].values(), str(s["n"])]
@@ -503,10 +512,20 @@ def format_cells(summaries: list[dict]) -> str:
             v = s["metrics"][m]
             lo, hi = v["ci95"]
             cols.append(f"{f(v['mean'])} [{f(lo)}, {f(hi)}]" if lo is not None else f(v["mean"]))
+        if flagged:
+            cols.append(FLAG_MARK if s.get("flagged") else "")
         body.append(cols)
     widths = [max(len(str(row[i])) for row in [header, *body]) for i in range(len(header))]
     lines = [
         "  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip()
         for row in [header, *body]
     ]
+    if flagged:
+        lines.append(FLAG_LEGEND)
     return "\n".join(lines)
+
+
+FLAG_LEGEND = (
+    f"{FLAG_MARK} mean progress below {PROGRESS_FLAG_RATIO:g} of the ideal run's (no slip, noise or delay): "
+    "a low deviation there does not mean good tracking"
+)
