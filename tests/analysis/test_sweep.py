@@ -46,7 +46,9 @@ def test_a_row_per_run_equal_to_each_runs_sim_json(tmp_path, capsys):
             text = row[key]
             if value is None:
                 assert text == "", key
-            elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            elif isinstance(value, bool):
+                assert text == ("true" if value else "false"), key  # as JSON writes it
+            elif not isinstance(value, (int, float)):
                 assert text == str(value), key
             else:
                 assert float(text) == value, key  # exact: floats are written with repr

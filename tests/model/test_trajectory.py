@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 
 from wiremote.model.kinematics import Pose
-from wiremote.model.trajectory import TargetSelector, circle, figure_eight, line, polyline, waypoints_from_csv
+from wiremote.model.trajectory import (
+    SAMPLE_SPACING_MM,
+    TargetSelector,
+    circle,
+    figure_eight,
+    line,
+    polyline,
+    waypoints_from_csv,
+)
 
 PATHS = {
     "line": line(500.0),
@@ -60,3 +68,75 @@ def test_waypoints_from_csv_with_header(tmp_path):
 def test_start_pose_is_tangent():
     assert PATHS["circle"].start_pose().theta_rad == pytest.approx(0.0, abs=0.01)
     assert PATHS["figure8"].start_pose().theta_rad == pytest.approx(math.pi / 4, abs=0.01)
+
+
+def _normal_at(path, s_mm: float) -> tuple[float, float]:
+    """The unit left normal of the path at arc length s_mm."""
+    (x0, y0), (x1, y1) = path.point_at(s_mm - 0.5), path.point_at(s_mm + 0.5)
+    h = math.hypot(x1 - x0, y1 - y0)
+    return -(y1 - y0) / h, (x1 - x0) / h
+
+
+@pytest.mark.parametrize("name", ["circle", "figure8", "square"])
+def test_monotonic_track_equals_brute_force_on_a_smooth_run(name):
+    """Away from the figure-eight's crossing, the monotonic projection is the nearest point of the
+    whole path: the window only decides which branch, never the distance."""
+    path = PATHS[name]
+    rng = np.random.default_rng(3)
+    s_true = np.arange(0.0, 2.3 * path.length_mm, 2.7)  # 270 mm/s at 10 ms ticks, over two laps
+    if name == "figure8":  # leave out 60 mm either side of the two passes of the crossing
+        phase = np.mod(s_true, path.length_mm / 2)
+        s_true = s_true[(phase > 60) & (phase < path.length_mm / 2 - 60)]
+    offset = 4.0 * np.sin(s_true / 97.0) + rng.normal(0, 0.5, len(s_true))
+    xy = []
+    for s, off in zip(s_true.tolist(), offset.tolist(), strict=True):
+        (x, y), (nx, ny) = path.point_at(s), _normal_at(path, s)
+        xy.append((x + off * nx, y + off * ny))
+    xy = np.array(xy)
+    windows = np.full(len(xy), 16.0)
+    if name == "figure8":
+        windows[np.flatnonzero(np.diff(s_true) > 10) + 1] = 200.0  # the gaps left out above
+    s_mm, d_mm = path.track(xy, windows)
+    assert np.allclose(d_mm, path.cross_track_brute_mm(xy), rtol=0, atol=1e-9)
+    if name != "figure8":
+        assert np.allclose(s_mm, s_true, atol=8.0)  # unwrapped over laps; a corner moves it by the offset
+
+
+def test_a_pose_near_the_figure_eight_crossing_is_measured_against_its_own_lobe():
+    """Walking one branch through the crossing 8 mm to its left: the other branch, at right
+    angles, comes closer than 8 mm, but the monotonic projection stays on its own branch."""
+    path = PATHS["figure8"]
+    walk = np.arange(path.length_mm / 2 - 100.0, path.length_mm / 2 + 100.0, 2.0)  # through (0, 0)
+    xy = []
+    for s in walk.tolist():
+        (x, y), (nx, ny) = path.point_at(s), _normal_at(path, s)
+        xy.append((x + 8.0 * nx, y + 8.0 * ny))
+    xy = np.array(xy)
+    s_mm, d_mm = path.track(xy, 16.0)
+    assert np.allclose(d_mm, 8.0, atol=0.2)
+    assert np.allclose(s_mm, walk, atol=0.5)
+    brute = path.cross_track_brute_mm(xy)
+    assert brute.min() < 1.0  # the nearest point of the whole path: the other lobe
+    # A pose right at the crossing, after one on its own branch 100 mm before it (a 200 mm window).
+    _, d_two = path.track(xy[[0, 50]], [0.0, 200.0])
+    assert d_two[1] == pytest.approx(8.0, abs=0.2) and brute[50] < 1.0
+
+
+def test_monotonic_track_on_an_open_path_and_standing_still():
+    path = PATHS["line"]
+    xy = np.column_stack([np.linspace(0, 500, 101), np.full(101, 3.0)])
+    s_mm, d_mm = path.track(xy, 16.0)
+    assert np.allclose(s_mm, xy[:, 0]) and np.allclose(d_mm, 3.0)
+    still = np.tile([[200.0, -2.0]], (50, 1))
+    s_still, d_still = path.track(still, 16.0)
+    assert np.all(s_still == 200.0) and np.allclose(d_still, 2.0)
+
+
+def test_monotonic_track_follows_a_jump_outside_its_window_only_locally():
+    """A pose far from the previous along-path position is searched near it, not globally."""
+    path = PATHS["circle"]
+    quarter = path.length_mm / 4
+    xy = np.array([path.point_at(0.0), path.point_at(quarter)])
+    s_mm, d_mm = path.track(xy, [0.0, 16.0])
+    assert 16.0 <= s_mm[1] <= 16.0 + 2 * SAMPLE_SPACING_MM  # the window's edge nearest the pose
+    assert d_mm[1] > 100.0
