@@ -27,7 +27,7 @@ import numpy as np
 
 from wiremote.analysis import metrics as m
 from wiremote.config import build
-from wiremote.config.schema import Config, resolve
+from wiremote.config.schema import SCHEMA, Config, resolve
 from wiremote.sim.simulator import simulate
 from wiremote.topology import LINKS
 
@@ -45,11 +45,10 @@ def ideal_config(config: Config) -> Config:
     no camera noise, no delay; defaults for everything else."""
     values = config.as_dict()
     given = {k: v for k, v in values.items() if any(_taken(k, p) for p in IDEAL_KEYS)}
-    bins = len(values["slip.edges_mm_s"]) + 1
+    bins = len(SCHEMA["slip.edges_mm_s"].default) + 1
     given |= {
         "seed": 0,
         "placement.architecture": "robot",
-        "slip.edges_mm_s": values["slip.edges_mm_s"],
         "slip.world_mean_mm_s": [0.0] * bins,
         "slip.world_sd_mm_s": [0.0] * bins,
         "slip.prior_mean_mm_s": [0.0] * bins,
