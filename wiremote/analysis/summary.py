@@ -68,8 +68,9 @@ def summarise(run: RunData) -> dict:
         if series is None:
             continue
         of_stream = np.isin(series.kind, kinds) if len(series.kind) else np.zeros(0, bool)
-        if measured[link] is not None:
-            of_stream &= measured[link]
+        in_window = measured[link]
+        if in_window is not None:
+            of_stream &= in_window
         sent, released = series.sent_ns[of_stream], series.released_ns[of_stream]
         streams[name] = {"link": link} | m.stream_summary(sent, released)
         if name != "stage":
