@@ -150,3 +150,22 @@ def test_bad_grid_is_one_line_and_status_2(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
     assert not (tmp_path / "results.csv").exists()
+
+
+def test_a_cell_whose_progress_is_below_nine_tenths_of_the_ideal_is_flagged():
+    from wiremote.analysis.sweep import FLAG_LEGEND, cell_summaries, format_cells
+
+    grids = [("placement.architecture", ["controller", "robot"])]
+    rows = [
+        {"grid.placement.architecture": a, "deviation_mm.rms": "3.0", "progress.ratio": r}
+        for a, r in [("controller", "0.5"), ("controller", "0.7"), ("robot", "0.99"), ("robot", "0.97")]
+    ]
+    cells = cell_summaries(rows, grids, ["deviation_mm.rms", "progress.ratio"])
+    assert [c["flagged"] for c in cells] == [True, False]
+    assert cells[0]["progress_ratio"] == pytest.approx(0.6)
+    lines = format_cells(cells).splitlines()
+    assert lines[1].startswith("controller") and lines[1].endswith("!")
+    assert lines[2].startswith("robot") and not lines[2].endswith("!")
+    assert lines[-1] == FLAG_LEGEND
+    unflagged = format_cells(cell_summaries(rows[2:], grids, ["deviation_mm.rms"]))
+    assert "!" not in unflagged

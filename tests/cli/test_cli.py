@@ -34,6 +34,10 @@ def test_sim_json_has_the_documented_keys(capsys):
     assert set(out["rejected"]) >= {"malformed", "auth", "replay", "stale"}
     assert out["duration_s"] == 5.0 and out["architecture"] == "controller"
     assert out["sender"]["mean_period_ms"] == pytest.approx(10.0, abs=0.01)
+    assert set(out["progress"]) >= {"distance_mm", "rate_mm_s", "laps", "ratio", "flagged"}
+    stream_keys = {"sent", "delivered", "lost", "mean_interval_ms", "mean_delay_ms", "mean_age_ms"}
+    for name in ("stage", "status"):
+        assert set(out["streams"][name]) >= stream_keys | {"mean_peak_age_ms", "period_plus_delay_ms"}
 
 
 def test_sim_writes_a_readable_run_directory(tmp_path, capsys):
