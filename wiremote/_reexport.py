@@ -1,20 +1,55 @@
 """Lazy re-exports for a package's `__init__` (PEP 562): a name is imported from its module on
 first use, so that importing one module of a package does not load all of its siblings.
+
+The names come from each module's own `__all__`, read from its source (not imported), so a
+module's `__all__` is the one list of what it exports and the package cannot drift from it.
 """
 
 from __future__ import annotations
 
+import ast
 import importlib
-from collections.abc import Callable, Mapping, MutableMapping
+from collections.abc import Callable, MutableMapping
+from pathlib import Path
 
 __all__ = ["lazy_reexports"]
 
 
+def _module_all(path: Path) -> tuple[list[str], set[str]]:
+    """A module's `__all__` (a literal list of strings) and the names it defines at top level."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+    exported: list[str] = []
+    defined: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            defined.add(node.name)
+        if isinstance(node, ast.Assign | ast.AnnAssign):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+            for target in targets:
+                if isinstance(target, ast.Name):
+                    defined.add(target.id)
+                    if target.id == "__all__" and node.value is not None:
+                        exported = list(ast.literal_eval(node.value))
+    return exported, defined
+
+
 def lazy_reexports(
-    package: str, exports: Mapping[str, tuple[str, ...]], namespace: MutableMapping[str, object]
-) -> tuple[Callable[[str], object], Callable[[], list[str]]]:
-    """The package's `__getattr__` and `__dir__` for `exports` (module → the names it re-exports)."""
-    module_of = {name: module for module, names in exports.items() for name in names}
+    package: str, package_file: str, namespace: MutableMapping[str, object]
+) -> tuple[Callable[[str], object], Callable[[], list[str]], list[str], dict[str, tuple[str, ...]]]:
+    """For the package whose `__init__` is `package_file`: its `__getattr__`, `__dir__`, `__all__`
+    and the exports per module (module → names). A name two modules export is taken from the one
+    that defines it."""
+    module_of: dict[str, str] = {}
+    for path in sorted(Path(package_file).parent.glob("*.py")):
+        if path.name.startswith("_"):
+            continue
+        names, defined = _module_all(path)
+        for name in names:
+            if name not in module_of or name in defined:
+                module_of[name] = path.stem
+    exports: dict[str, tuple[str, ...]] = {}
+    for name, module in module_of.items():
+        exports[module] = (*exports.get(module, ()), name)
 
     def __getattr__(name: str) -> object:
         module = module_of.get(name)
@@ -27,4 +62,4 @@ def lazy_reexports(
     def __dir__() -> list[str]:
         return sorted({*namespace, *module_of})
 
-    return __getattr__, __dir__
+    return __getattr__, __dir__, sorted(module_of), exports

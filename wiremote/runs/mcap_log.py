@@ -35,6 +35,22 @@ from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.runs.reader import RunData
 
+__all__ = [
+    "FRAME",
+    "command_message",
+    "delay_message",
+    "link_topic",
+    "observation_message",
+    "path_message",
+    "pose_message",
+    "records",
+    "schema_of",
+    "stamp",
+    "status_message",
+    "watchdog_message",
+    "write_mcap",
+]
+
 FRAME = "world"
 
 POSE, STATUS, COMMANDS, OBSERVATIONS, WATCHDOG, PATH = (
