@@ -99,10 +99,12 @@ def bounded_int(low: int, high: int) -> Callable[[str], int]:
 
 
 def bounded_float(low: float, high: float, low_open: bool = True) -> Callable[[str], float]:
-    """An argparse type: a finite number in (low, high] (or [low, high]); never NaN or inf."""
+    """An argparse type: a finite number in (low, high] (or [low, high]), ASCII decimal; never NaN or inf."""
 
     def parse(text: str) -> float:
         try:
+            if not text.isascii() or "_" in text:  # float() also takes ١٢, full-width digits and 1_0
+                raise ValueError(text)
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None

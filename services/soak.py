@@ -48,7 +48,6 @@ import shutil
 import signal
 import sys
 import time
-import tomllib
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,11 +57,11 @@ import numpy as np
 from services.run import System, default_out_dir, free_ports
 from wiremote.analysis import metrics as m
 from wiremote.analysis.summary import deviation_of, summarise
-from wiremote.config.schema import Config
+from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
 from wiremote.runs.reader import RunData, read_run
-from wiremote.runs.writer import write_facts, write_result
+from wiremote.runs.writer import json_text, write_facts, write_result
 from wiremote.topology import NODES, PROXY_OF, REVERSE_OF
 
 RECOVERY_HOLD_S = 1.0
@@ -79,7 +78,13 @@ KILLABLE = ("controller", "camera")
 
 
 class ScheduleError(ValueError):
-    pass
+    """A fault schedule that cannot be run; the command prints it as one line, exit 2."""
+
+
+FAULT_FIELDS = ("name", "kind", "at_s", "for_s", "link", "direction", "netem", "node")
+MAX_SCHEDULE_BYTES = 1 << 20
+MAX_FAULTS = 10_000
+MAX_THRESHOLD_MM = 100_000.0  # as the config's longest length
 
 
 @dataclass(frozen=True)
@@ -105,34 +110,50 @@ class Schedule:
 
     @classmethod
     def load(cls, path: str, duration_s: float) -> Schedule:
+        """The schedule in a TOML file (read bounded, a regular file only); ScheduleError, one line."""
         try:
-            with open(path, "rb") as f:
-                tree = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ScheduleError(f"{path}: {e}") from None
+            tree = read_toml(path, MAX_SCHEDULE_BYTES)
+        except ConfigError as e:
+            raise ScheduleError(str(e)) from None
         return cls.from_tree(tree, duration_s)
 
     @classmethod
     def from_tree(cls, tree: dict, duration_s: float) -> Schedule:
+        """The schedule of a parsed TOML table; ScheduleError naming the fault and field at fault."""
         from netem.profile import ProfileError, parse_profile
 
+        unknown = sorted(set(tree) - {"fault", "repeat_s", "recovery_threshold_mm"})
+        if unknown:
+            raise ScheduleError(f"unknown key {unknown[0]!r} (fault, repeat_s, recovery_threshold_mm)")
+        entries = tree.get("fault", [])
+        if not isinstance(entries, list) or not all(isinstance(f, dict) for f in entries):
+            raise ScheduleError("fault: expected [[fault]] tables")
+        if len(entries) > MAX_FAULTS:
+            raise ScheduleError(f"{len(entries)} faults, expected at most {MAX_FAULTS}")
         base = []
-        for i, f in enumerate(tree.get("fault", [])):
+        for i, f in enumerate(entries):
             where = f"fault {i + 1}"
+            unknown = sorted(set(f) - set(FAULT_FIELDS))
+            if unknown:
+                raise ScheduleError(f"{where}: unknown field {unknown[0]!r} ({', '.join(FAULT_FIELDS)})")
+            for name in ("at_s", "for_s"):
+                if name not in f:
+                    raise ScheduleError(f"{where}: needs at_s and for_s as numbers (no {name})")
+            texts = {k: f[k] for k in ("name", "kind", "link", "direction", "netem", "node") if k in f}
+            for name, value in texts.items():
+                if not isinstance(value, str):
+                    raise ScheduleError(f"{where}: {name}: expected a string, got {_shown(value)}")
             kind = f.get("kind")
-            try:
-                fault = Fault(
-                    name=str(f.get("name", f"{kind} {i + 1}")),
-                    kind=kind,
-                    at_s=float(f["at_s"]),
-                    for_s=float(f["for_s"]),
-                    link=f.get("link", ""),
-                    direction=f.get("direction", "both"),
-                    netem=f.get("netem", ""),
-                    node=f.get("node", ""),
-                )
-            except (KeyError, TypeError, ValueError) as e:
-                raise ScheduleError(f"{where}: needs at_s and for_s as numbers ({e})") from None
+            fault = Fault(
+                name=f.get("name", f"{kind} {i + 1}"),
+                kind=kind,
+                at_s=_seconds(f["at_s"], f"{where}: at_s"),
+                for_s=_seconds(f["for_s"], f"{where}: for_s"),
+                link=f.get("link", ""),
+                direction=f.get("direction", "both"),
+                netem=f.get("netem", ""),
+                node=f.get("node", ""),
+            )
             if kind == "link":
                 if fault.link not in PROXY_OF or fault.direction not in ("up", "down", "both"):
                     raise ScheduleError(f"{where}: link is one of {sorted(PROXY_OF)}, direction up|down|both")
@@ -148,20 +169,43 @@ class Schedule:
             if fault.at_s < 0 or fault.for_s <= 0:
                 raise ScheduleError(f"{where}: at_s ≥ 0 and for_s > 0")
             base.append(fault)
-        repeat = float(tree.get("repeat_s", 0) or 0)
+        repeat = _seconds(tree.get("repeat_s", 0), "repeat_s")
         faults = list(base)
         if repeat > 0 and base:
             if repeat < max(f.end_s for f in base):
                 raise ScheduleError("repeat_s is shorter than the schedule")
             k = 1
-            while k * repeat < duration_s and k < 10_000:
+            while k * repeat < duration_s and k < 10_000 and len(faults) + len(base) <= MAX_FAULTS:
                 faults += [Fault(**{**f.__dict__, "name": f.name, "at_s": f.at_s + k * repeat}) for f in base]
                 k += 1
         faults = tuple(sorted((f for f in faults if f.end_s < duration_s), key=lambda f: f.at_s))
         for a, b in zip(faults, faults[1:], strict=False):
             if b.at_s < a.end_s:
                 raise ScheduleError(f"{b.name!r} at {b.at_s} s starts before {a.name!r} ends")
-        return cls(faults, float(tree.get("recovery_threshold_mm", 0) or 0))
+        threshold = tree.get("recovery_threshold_mm", 0)
+        if (
+            isinstance(threshold, bool)
+            or not isinstance(threshold, (int, float))
+            or not 0 <= threshold <= MAX_THRESHOLD_MM
+        ):
+            raise ScheduleError(
+                f"recovery_threshold_mm: expected a number in [0, {MAX_THRESHOLD_MM:g}], "
+                f"got {_shown(threshold)}"
+            )
+        return cls(faults, float(threshold))
+
+
+def _shown(value) -> str:
+    """A schedule's value as a short piece of one error line."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:60] + "…"
+
+
+def _seconds(value, where: str) -> float:
+    """A schedule's time: a finite number of seconds in [0, a day]; ScheduleError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= DAY_S:
+        raise ScheduleError(f"{where}: expected a number of seconds in [0, {DAY_S:g}], got {_shown(value)}")
+    return float(value)
 
 
 # --- the control API and /proc --------------------------------------------------------------------
@@ -289,7 +333,7 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
     report = analyse(run, schedule, boundaries, memory)
     report.update(wall_s=run.wall_s, log=log, unexpected_exits=unexpected, run_dir=str(out))
     report["all_recovered"] = all(p["recovered"] for p in report["phases"] if p["fault"]) and not unexpected
-    (out / layout.SOAK_REPORT).write_text(json.dumps(report, indent=2) + "\n")
+    (out / layout.SOAK_REPORT).write_text(json_text(report, indent=2) + "\n")
     return report
 
 
@@ -462,7 +506,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
     progress = None if args.json else (lambda line: print(line, flush=True))
     report = soak(config, schedule, out, progress)
     if args.json:
-        print(json.dumps(report))
+        print(json_text(report))
     else:
         print(format_report(report))
         print(f"run directory      {out}")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,8 +33,8 @@ from services.base import address, resolve_udp
 from services.run import realtime_summary
 from wiremote.config.schema import Config
 from wiremote.runs import layout
-from wiremote.runs.reader import closed_loop_window
-from wiremote.runs.writer import write_facts, write_result
+from wiremote.runs.reader import RunDirectoryError, closed_loop_window
+from wiremote.runs.writer import json_text, write_facts, write_result
 from wiremote.topology import FORWARD_LINKS, NODES, REVERSE_OF, proxy_seed
 
 RESOLVE_TIMEOUT_S = 120.0
@@ -105,7 +104,7 @@ async def _serve_link(args, config: Config, up, down, token: str | None = None) 
         if args.out:
             out = Path(args.out)
             out.mkdir(parents=True, exist_ok=True)
-            (out / f"link_{args.link}.stats.json").write_text(json.dumps(stats, indent=2) + "\n")
+            (out / f"link_{args.link}.stats.json").write_text(json_text(stats, indent=2) + "\n")
     return 0
 
 
@@ -140,16 +139,16 @@ def collect_main(args: argparse.Namespace, config: Config) -> int:
         return 1
     try:
         go, end = closed_loop_window(out, config)
-    except ValueError as e:
+        (out / layout.CONFIG).write_text(tomli_w.dumps(config.as_tree()))
+        measured_s = (end - go) * 1e-9
+        write_facts(out, fresh=True, mode="realtime", measured_s=measured_s)
+        summary = realtime_summary(config, out, go, end, measured_s)
+    except RunDirectoryError as e:  # the nodes' logs, read bounded: one line naming the file
         print(f"wiremote collect: {e}", file=sys.stderr)
         return 1
-    (out / layout.CONFIG).write_text(tomli_w.dumps(config.as_tree()))
-    measured_s = (end - go) * 1e-9
-    write_facts(out, fresh=True, mode="realtime", measured_s=measured_s)
-    summary = realtime_summary(config, out, go, end, measured_s)
     write_result(out, summary)
     if args.json:
-        print(json.dumps(summary))
+        print(json_text(summary))
     else:
         print(format_table(summary))
         print(f"run directory      {out}")

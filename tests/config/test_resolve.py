@@ -39,7 +39,6 @@ BAD = [
     (["--set", "sync.fast_interval_ms=1e308"], "sync.fast_interval_ms"),
     (["--set", "controller.predicted_delay_ms=1e308"], "controller.predicted_delay_ms"),
     (["--set", "duration_s=1e300"], "duration_s"),
-    (["--duration", "1e7"], "duration_s"),
     (["--set", "warmup_s=40"], "warmup_s"),
     (["--set", "slip.interval_s=1e-300"], "slip.interval_s"),
     (["--set", "slip.edges_mm_s=[1e308]"], "slip.edges_mm_s"),

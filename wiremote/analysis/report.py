@@ -7,15 +7,23 @@ itself is wiremote.cli.report.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from wiremote.analysis import figures as fg
-from wiremote.analysis.summary import deviation_of, summarise
+from wiremote.analysis.summary import deviation_of, format_table, summarise
 from wiremote.analysis.sweep import cell_summaries
 from wiremote.config.schema import resolve
 from wiremote.runs import layout
-from wiremote.runs.reader import RunData, RunDirectoryError, SweepData, is_sweep, read_run, read_sweep
+from wiremote.runs.reader import (
+    MAX_JSON_BYTES,
+    RunData,
+    RunDirectoryError,
+    SweepData,
+    is_sweep,
+    read_json,
+    read_run,
+    read_sweep,
+)
 from wiremote.topology import REVERSE_OF
 
 __all__ = [
@@ -57,6 +65,8 @@ def load(
             raise ReportError(f"{directory}: no {layout.CONFIG} (not a run directory)")
         config = resolve(config_path, overrides or [])
     run = read_run(directory, config)
+    if not len(run.truth["t_s"]):  # a header alone: no metric or figure to show, only nulls
+        raise ReportError(f"{directory}: no ground truth rows in the measured window: nothing to report")
     summary = None if recompute or config is not None else _result_json(directory)
     if summary is None:
         run.summary, run.summary_source = summarise(run), "recomputed"
@@ -66,13 +76,17 @@ def load(
 
 
 def _result_json(directory: Path) -> dict | None:
+    """result.json; None when missing or torn (killed while writing it: recompute)."""
     path = directory / layout.RESULT
     if not path.exists():
         return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # killed while writing it: recompute
+    summary = read_json(path, MAX_JSON_BYTES)
+    if summary is not None:
+        try:
+            format_table({**summary, "wall_s": summary.get("wall_s") or 0.0})  # what report shows
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+            raise ReportError(f"{path}: not a run summary ({type(e).__name__}: {e})") from None
+    return summary
 
 
 def label_of(run: RunData, others: list[RunData]) -> str:

@@ -15,6 +15,7 @@ from wiremote.config import build
 from wiremote.nodes import events as ev
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs.reader import RunData, from_sim
+from wiremote.runs.writer import finite
 from wiremote.sim.simulator import SimResult
 from wiremote.topology import NODES, WIRELESS_LINK
 
@@ -80,7 +81,7 @@ def summarise(run: RunData) -> dict:
     for fact in ("measured_s", "interrupted"):
         if run.facts.get(fact) is not None:
             summary[fact] = run.facts[fact]
-    return summary
+    return finite(summary)  # an overflowed figure is null, so every printer writes valid JSON
 
 
 def _measured(run: RunData, s) -> np.ndarray | None:
@@ -123,8 +124,8 @@ def format_table(summary: dict) -> str:
     for name, link in summary["links"].items():
         q = link["delay_ms"]
         lines.append(
-            f"link {name:<17} delay p50 {f(q['p50'])} p99 {f(q['p99'])} ms, loss {link['loss'] * 100:.1f}% "
-            f"of {link['datagrams']}"
+            f"link {name:<17} delay p50 {f(q['p50'])} p99 {f(q['p99'])} ms, "
+            f"loss {f(None if link['loss'] is None else link['loss'] * 100, '.1f')}% of {link['datagrams']}"
         )
     rejected = {k: v for k, v in summary["rejected"].items() if v}
     lines.append(f"rejected           {rejected or 'none'}")

@@ -42,14 +42,20 @@ from typing import Any
 
 import numpy as np
 
-from wiremote.config.schema import ConfigError, _toml_value, parse_override, resolve
+from netem.traces import InputFileError, read_bounded_bytes, read_bounded_text
+from wiremote.config.schema import _toml_value, parse_override, read_toml, resolve
 from wiremote.runs import layout
+from wiremote.runs.writer import json_text
 
 RESULTS = layout.SWEEP_RESULTS
 META = layout.SWEEP_META
 FIXED_COLUMNS = ("repeat", "seed")
 GRID_PREFIX = "grid."
 DEFAULT_METRICS = ("deviation_mm.rms", "deviation_mm.p95")
+# Limits of one sweep: every run is planned (and its RunSpec held) before the first one starts.
+MAX_REPEATS = 10_000
+MAX_RUNS = 100_000
+MAX_RESULTS_BYTES = 1 << 30  # results.csv and sweep.json: 100 000 rows of a few kB each fit
 
 
 class SweepError(ValueError):
@@ -67,6 +73,8 @@ def parse_grid(item: str) -> tuple[str, list]:
         raise SweepError(f"--grid {item!r}: expected KEY=V1,V2,… or KEY=[V1, V2, …]")
     if key == "seed":
         raise SweepError("--grid seed: seeds come from --seed and --repeats, not from a grid")
+    if any(ord(c) < 0x20 and c != "\t" or ord(c) == 0x7F for c in raw):
+        raise SweepError(f"--grid {key}: a control character in the values, expected one line")
     raw = raw.strip()
     values = None
     if raw.startswith("["):
@@ -202,14 +210,30 @@ class ResultsTable:
             self._load()
 
     def _load(self) -> None:
-        text = self.path.read_text()
+        try:
+            data = read_bounded_bytes(str(self.path), MAX_RESULTS_BYTES)
+            text = data.decode()
+            if "\0" in text:
+                raise ValueError("binary content")
+        except InputFileError as e:
+            raise SweepError(str(e)) from None
+        except ValueError as e:  # UnicodeDecodeError too
+            raise SweepError(f"{self.path}: not a results table ({e})") from None
         complete = text if text.endswith("\n") else text[: text.rfind("\n") + 1]  # drop a torn last line
-        reader = csv.reader(io.StringIO(complete))
-        header = next(reader, None)
-        if header is None:
+        try:
+            records = list(csv.reader(io.StringIO(complete)))
+        except csv.Error as e:
+            raise SweepError(f"{self.path}: not CSV ({e})") from None
+        if not records:
             return
+        header = records[0]
+        if "repeat" not in header:
+            raise SweepError(f"{self.path}: no column 'repeat', not a sweep's results table")
         self.columns = header
-        self.rows = [dict(zip(header, r, strict=True)) for r in reader if len(r) == len(header)]
+        self.rows = [dict(zip(header, r, strict=True)) for r in records[1:] if len(r) == len(header)]
+        for n, r in enumerate(self.rows):
+            if not (r["repeat"].isascii() and r["repeat"].isdigit()):
+                raise SweepError(f"{self.path}: row {n + 1}: repeat {r['repeat']!r}, expected an integer")
         if complete != text:
             self._rewrite()
 
@@ -279,22 +303,17 @@ def plan(
     paired: bool = False,
 ) -> tuple[dict, list[RunSpec]]:
     """The base configuration and every run of the sweep, validated (a bad value fails before any run)."""
-    if repeats < 1:
-        raise SweepError(f"--repeats {repeats}: expected at least 1")
+    if not 1 <= repeats <= MAX_REPEATS:
+        raise SweepError(f"--repeats {repeats}: expected 1 to {MAX_REPEATS}")
     if not grids:
         raise SweepError("expected at least one --grid KEY=V1,V2,…")
     keys = [k for k, _ in grids]
     if len(set(keys)) != len(keys):
         raise SweepError(f"--grid: a key is given twice ({', '.join(k for k in keys if keys.count(k) > 1)})")
-    base_tree: dict = {}
-    if config_file is not None:
-        try:
-            with open(config_file, "rb") as f:
-                base_tree = tomllib.load(f)
-        except OSError as e:
-            raise ConfigError(str(config_file), f"cannot read: {e.strerror}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(str(config_file), f"not valid TOML: {e}") from None
+    total = repeats * math.prod(len(values) for _, values in grids)
+    if total > MAX_RUNS:
+        raise SweepError(f"{total} runs ({repeats} per cell): expected at most {MAX_RUNS}")
+    base_tree = read_toml(config_file) if config_file is not None else {}
     overrides = tuple(overrides)
     base = resolve(None, overrides, seed=seed, duration_s=duration_s, base=base_tree)
     specs = []
@@ -324,7 +343,7 @@ def plan(
 def _check_meta(out: Path, meta: dict) -> None:
     path = out / META
     if path.exists():
-        old = json.loads(path.read_text())
+        old = _read_meta(path)
         if old.get("base") != meta["base"] or old.get("paired") != meta["paired"]:
             changed = sorted(
                 k
@@ -339,7 +358,27 @@ def _check_meta(out: Path, meta: dict) -> None:
         for k, vs in meta["grid"].items():
             grid[k] = list(dict.fromkeys([*grid.get(k, []), *vs]))
         meta = dict(meta, grid=grid, repeats=max(meta["repeats"], old.get("repeats", 0)))
-    path.write_text(json.dumps(meta, indent=2) + "\n")
+    path.write_text(json_text(meta, indent=2) + "\n")
+
+
+def _read_meta(path: Path) -> dict:
+    """A sweep.json as written by _check_meta; SweepError with one line for anything else."""
+    try:
+        meta = json.loads(read_bounded_text(str(path), MAX_RESULTS_BYTES))
+    except InputFileError as e:
+        raise SweepError(str(e)) from None
+    except ValueError as e:  # JSONDecodeError
+        raise SweepError(f"{path}: not JSON ({e})") from None
+    grid = meta.get("grid", {}) if isinstance(meta, dict) else None
+    if (
+        not isinstance(meta, dict)
+        or not isinstance(meta.get("base", {}), dict)
+        or not isinstance(grid, dict)
+        or not all(isinstance(v, list) for v in grid.values())
+        or not isinstance(meta.get("repeats", 0), int)
+    ):
+        raise SweepError(f"{path}: not a sweep's metadata (base, grid, repeats, paired)")
+    return meta
 
 
 def run_sweep(
@@ -369,7 +408,10 @@ def run_sweep(
         paired=paired,
     )
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SweepError(f"--out {out}: cannot create the directory: {e.strerror}") from None
     _check_meta(out, meta)
     table = ResultsTable(out / RESULTS)
     done = table.keys_done()

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import argparse
-import json
+import os
 import sys
 import time
 
 from netem.cli import bounded_int
 from netem.cli import register as register_netem_commands
+from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
 from wiremote.config.schema import Config, ConfigError, default_toml, resolve
+from wiremote.runs.writer import json_text
+from wiremote.wire.keys import KeyMissing, load_key
 
 EXIT_USAGE = 2
 
@@ -25,12 +28,12 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one key, dotted (e.g. placement.architecture=robot); repeatable",
     )
-    parser.add_argument("--seed", type=int, help="seed of the run (overrides `seed`)")
+    parser.add_argument("--seed", type=SEED, help="seed of the run (overrides `seed`)")
     parser.add_argument(
-        "--duration", type=float, metavar="SECONDS", help="length of the run (overrides duration_s)"
+        "--duration", type=DURATION_S, metavar="SECONDS", help="length of the run (overrides duration_s)"
     )
     parser.add_argument(
-        "--out", metavar="DIR", help="write the run directory (config, logs, ground truth) here"
+        "--out", type=out_dir, metavar="DIR", help="write the run directory (config, logs, ground truth) here"
     )
     parser.add_argument(
         "--json", action="store_true", help="print one JSON object on stdout and nothing else"
@@ -57,7 +60,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.out:
         write_sim_run(args.out, result, summary)
     if args.json:
-        print(json.dumps(summary))
+        print(json_text(summary))
     else:
         print(format_table(summary))
         if args.out:
@@ -68,6 +71,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from services.run import run
 
+    config = load_config(args)
     metrics_base_port = getattr(args, "metrics_base_port", None)
     if metrics_base_port is not None:
         from netem.metrics import MISSING, available
@@ -75,7 +79,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not available():
             print(f"wiremote run: --metrics-base-port: {MISSING}", file=sys.stderr)
             return EXIT_USAGE
-    return run(load_config(args), args.out, args.json, metrics_base_port)
+    if os.environ.get("WIREMOTE_KEY_FILE") or os.environ.get("WIREMOTE_KEY"):
+        # The key the nodes will be given, checked here so that a bad one is one line, not
+        # three nodes failing to start; without one, `run` makes a fresh random key.
+        try:
+            key = load_key(None, os.environ, insecure=False)
+            if b"\0" in key or not _is_utf8(key):  # `run` hands the key to its nodes as text
+                raise KeyMissing("key file: binary content, expected the key as text (e.g. 64 hex digits)")
+        except KeyMissing as e:
+            print(f"wiremote run: {e}", file=sys.stderr)
+            return EXIT_USAGE
+    return run(config, args.out, args.json, metrics_base_port)
+
+
+def _is_utf8(data: bytes) -> bool:
+    try:
+        data.decode()
+    except UnicodeDecodeError:
+        return False
+    return True
 
 
 def _with_config(main):
@@ -115,6 +137,9 @@ def _register_services(subparsers) -> None:
     for name in ("camera", "controller", "robot", "link", "collect", "soak"):
         parser = subparsers.choices[name]
         parser.set_defaults(func=_with_config(parser.get_default("func")))
+    for action in subparsers.choices["collect"]._actions:
+        if action.dest == "run_dir":  # waited on for the nodes' stats: a file would wait forever
+            action.type = out_dir
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep.register(subparsers)
     report.register(subparsers, add_run_options)
+    one_line_errors(parser)
+    for sub in subparsers.choices.values():
+        bound_numbers(sub)
     return parser
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from wiremote.analysis.report import (
 )
 from wiremote.analysis.summary import format_table
 from wiremote.analysis.sweep import format_cells
+from wiremote.runs.writer import json_text
 
 
 def register(subparsers, add_run_options) -> None:
@@ -94,7 +94,7 @@ def cmd_report(args) -> int:
             "cells": sweep_cells(s, metrics),
         }
     if args.json:
-        print(json.dumps(result))
+        print(json_text(result))
         return 0
     for run in runs:
         print(f"== {run.directory} ({run.summary_source})")

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from wiremote.analysis.sweep import DEFAULT_METRICS, RESULTS, SweepError, format_cells, parse_grid, run_sweep
+from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
+from wiremote.runs.writer import json_text
 
 
 def register(subparsers) -> None:
@@ -29,7 +30,7 @@ def register(subparsers) -> None:
         help="values of one config key, comma-separated TOML literals (else strings), or a TOML list "
         'for values with commas: \'links.controller_robot=["delay 5ms", "delay 50ms 40ms"]\'; repeatable',
     )
-    p.add_argument("--repeats", type=int, default=3, metavar="N", help="runs per cell (default 3)")
+    p.add_argument("--repeats", type=REPEATS, default=3, metavar="N", help="runs per cell (default 3)")
     p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
     p.add_argument(
         "--set",
@@ -39,9 +40,9 @@ def register(subparsers) -> None:
         metavar="KEY=VALUE",
         help="base override; repeatable",
     )
-    p.add_argument("--seed", type=int, help="base seed the runs' seeds are derived from")
-    p.add_argument("--duration", type=float, metavar="SECONDS", help="length of each run")
-    p.add_argument("--jobs", type=int, metavar="J", help="parallel processes (default: one per CPU)")
+    p.add_argument("--seed", type=SEED, help="base seed the runs' seeds are derived from")
+    p.add_argument("--duration", type=DURATION_S, metavar="SECONDS", help="length of each run")
+    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",
@@ -59,7 +60,9 @@ def register(subparsers) -> None:
         metavar="NAME",
         help=f"column to summarise per cell, dotted (default {', '.join(DEFAULT_METRICS)}); repeatable",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="sweep directory (results.csv, sweep.json)")
+    p.add_argument(
+        "--out", type=out_dir, required=True, metavar="DIR", help="sweep directory (results.csv, sweep.json)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.add_argument(
         "--progress",
@@ -95,7 +98,7 @@ def cmd_sweep(args) -> int:
         return 2
     if args.json:
         print(
-            json.dumps(
+            json_text(
                 {
                     "out": str(outcome.out),
                     "executed": outcome.executed,

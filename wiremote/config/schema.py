@@ -18,6 +18,7 @@ from typing import Any
 
 from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
+from netem.traces import InputFileError, read_bounded_text
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 
@@ -217,9 +218,7 @@ SCHEMA: dict[str, Key] = {
     ),
     "trajectory.file": Key("", text, "CSV of x_mm,y_mm waypoints (kind = csv)"),
     "trajectory.closed": Key(False, boolean, "polyline/csv: close the loop"),
-    "robot.wheel_base_mm": Key(
-        14.0, number(0, 1000, low_open=True), "W, distance between the wheels (mm)"
-    ),
+    "robot.wheel_base_mm": Key(14.0, number(0, 1000, low_open=True), "W, distance between the wheels (mm)"),
     "robot.alpha_mm_s": Key(
         271.0, number(0, MAX_SPEED_MM_S, low_open=True), "α, the control law's speed (mm/s)"
     ),
@@ -263,9 +262,7 @@ SCHEMA: dict[str, Key] = {
     "slip.prior_sd_mm_s": Key(
         [2.72, 19.3], numbers(item=number(0, MAX_SPEED_MM_S)), "sd of the prior per bin (mm/s)"
     ),
-    "learner.interval_s": Key(
-        1.0, number(0.001, MAX_INTERVAL_S), "observations per slip estimate (s)"
-    ),
+    "learner.interval_s": Key(1.0, number(0.001, MAX_INTERVAL_S), "observations per slip estimate (s)"),
     "learner.forgetting": Key(0.2, number(0, 1), "smallest weight of a new slip estimate"),
     "learner.prior_weight": Key(2.0, number(0, 1e6), "the prior counts as this many estimates"),
     "controller.delay_predictor": Key(
@@ -324,9 +321,7 @@ for _node in ("camera", "controller", "robot"):
     SCHEMA[f"clocks.{_node}.offset_s"] = Key(
         0.0, number(-1e6, 1e6), f"{_node} clock offset from true time (s)"
     )
-    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(
-        0.0, number(-1000, 1000), f"{_node} clock drift (ppm)"
-    )
+    SCHEMA[f"clocks.{_node}.drift_ppm"] = Key(0.0, number(-1000, 1000), f"{_node} clock drift (ppm)")
 
 
 def flatten(tree: dict, prefix: str = "") -> dict[str, Any]:
@@ -351,17 +346,54 @@ def unflatten(flat: dict[str, Any]) -> dict:
     return tree
 
 
+# A TOML literal begins so: a value written so that does not parse is a mistake, not a string.
+_LITERAL_START = ('"', "'", "[", "{")
+
+
 def parse_override(item: str) -> tuple[str, Any]:
-    """KEY=VALUE: the value is read as a TOML literal (3, 2.5, true, [1, 2]), else as a string."""
+    """KEY=VALUE: the value is read as one whole TOML literal (3, 2.5, true, [1, 2]), else as a
+    string; a control character (a newline would start a second TOML line, silently dropped) or a
+    quoted or bracketed value that does not parse is refused."""
     key, sep, raw = item.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ConfigError(item, "expected KEY=VALUE")
+        raise ConfigError(_shown(item), "expected KEY=VALUE")
+    bad = next((c for c in item if ord(c) < 0x20 and c != "\t" or ord(c) == 0x7F), None)
+    if bad is not None:
+        raise ConfigError(_shown(key), f"a control character ({bad!r}) in the value, expected one line")
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key, value
+        parsed = tomllib.loads(f"v = {raw}")
+    except tomllib.TOMLDecodeError as e:
+        if raw.strip().startswith(_LITERAL_START):
+            raise ConfigError(key, f"expected a TOML value, got {raw.strip()!r} ({e})") from None
+        return key, raw
+    if set(parsed) != {"v"}:  # unreachable without a newline; kept as the guarantee
+        raise ConfigError(key, f"expected one value, got {raw!r}")
+    return key, parsed["v"]
+
+
+def _shown(text: str, limit: int = 80) -> str:
+    """`text` as one short line for an error message."""
+    shown = repr(text)[1:-1]
+    return shown if len(shown) <= limit else shown[:limit] + "…"
+
+
+# The largest configuration file read (the full default one is under 6 kB).
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def read_toml(file: str | Path, max_bytes: int = MAX_CONFIG_BYTES) -> dict:
+    """The TOML table in `file`, read bounded and without blocking (a regular file only, never a
+    FIFO or a device); raises ConfigError naming the file with one line."""
+    try:
+        text = read_bounded_text(str(file), max_bytes)
+    except InputFileError as e:
+        reason = str(e).removeprefix(f"cannot read {file}: ")
+        raise ConfigError(str(file), f"cannot read: {reason}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(str(file), f"not valid TOML: {e}") from None
 
 
 class Config:
@@ -396,13 +428,7 @@ def resolve(
     if base:
         given.update(flatten(base))
     if file is not None:
-        try:
-            with open(file, "rb") as f:
-                given.update(flatten(tomllib.load(f)))
-        except OSError as e:
-            raise ConfigError(str(file), f"cannot read: {e.strerror}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(str(file), f"not valid TOML: {e}") from None
+        given.update(flatten(read_toml(file)))
     for item in overrides:
         key, value = parse_override(item)
         given[key] = value

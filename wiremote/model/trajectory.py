@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import bisect
 import csv
+import io
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from pathlib import Path as FilePath
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from netem.traces import read_bounded_text
 from wiremote.model.kinematics import Pose
 
 __all__ = [
@@ -31,6 +33,11 @@ __all__ = [
 ]
 
 SAMPLE_SPACING_MM = 1.0
+# A polyline's bounds: each waypoint within 100 m of the origin (the config's bound of a length),
+# the whole path at most 2 km (sampled every millimetre: 2e6 points, 32 MB), its file at most 16 MiB.
+MAX_WAYPOINT_MM = 100_000.0
+MAX_PATH_LENGTH_MM = 2_000_000.0
+MAX_WAYPOINT_FILE_BYTES = 16 << 20
 
 # A closed curve's (x, y) coordinates (mm) at parameters t in [0, 2π).
 Curve = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
@@ -210,8 +217,13 @@ def polyline(waypoints_mm: ArrayLike, closed: bool = False, name: str = "polylin
     wp = np.asarray(waypoints_mm, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 2 or len(wp) < 2:
         raise ValueError("a polyline needs at least two (x, y) waypoints")
+    if not np.isfinite(wp).all():
+        raise ValueError("a polyline's waypoints must be finite numbers")
     if closed:
         wp = np.vstack([wp, wp[:1]])
+    length_mm = float(np.hypot(*np.diff(wp, axis=0).T).sum())
+    if length_mm > MAX_PATH_LENGTH_MM:
+        raise ValueError(f"a polyline of {length_mm:g} mm, expected at most {MAX_PATH_LENGTH_MM:g} mm")
     pieces = []
     for a, b in zip(wp[:-1], wp[1:], strict=True):
         n = max(1, int(math.hypot(*(b - a)) / SAMPLE_SPACING_MM))
@@ -223,18 +235,47 @@ def polyline(waypoints_mm: ArrayLike, closed: bool = False, name: str = "polylin
 
 def waypoints_from_csv(path: str | FilePath) -> NDArray[np.float64]:
     """Waypoints from a CSV of x_mm,y_mm (a header line is allowed)."""
+    # Bounded and non-blocking (a regular file only, never a FIFO or /dev/zero); InputFileError
+    # (a ValueError) names the file in one line.
+    text = read_bounded_text(str(path), MAX_WAYPOINT_FILE_BYTES)
     rows = []
-    with open(path, newline="") as f:
-        for n, row in enumerate(csv.reader(f), start=1):
-            if not row or row[0].strip().startswith("#"):
-                continue
-            try:
-                rows.append((float(row[0]), float(row[1])))
-            except (ValueError, IndexError):
-                if n == 1:
-                    continue  # header
-                raise ValueError(f"{path}:{n}: expected x_mm,y_mm, got {row!r}") from None
+    try:
+        lines = list(csv.reader(io.StringIO(text, newline="")))
+    except csv.Error as e:
+        raise ValueError(f"{path}: not CSV ({e})") from None
+    for n, row in enumerate(lines, start=1):
+        if not row or row[0].strip().startswith("#"):
+            continue
+        try:
+            x, y = _coordinate(row[0]), _coordinate(row[1])
+        except (ValueError, IndexError):
+            if n == 1:
+                continue  # header
+            raise ValueError(f"{path}:{n}: expected x_mm,y_mm, got {_short(row)}") from None
+        if not (abs(x) <= MAX_WAYPOINT_MM and abs(y) <= MAX_WAYPOINT_MM):
+            raise ValueError(
+                f"{path}:{n}: expected coordinates within ±{MAX_WAYPOINT_MM:g} mm, got {_short(row)}"
+            )
+        rows.append((x, y))
+    if len(rows) < 2:
+        raise ValueError(f"{path}: expected at least two x_mm,y_mm waypoints, got {len(rows)}")
     return np.asarray(rows, dtype=float)
+
+
+def _coordinate(cell: str) -> float:
+    """An ASCII decimal number (float() alone also takes `nan`, `١٢` and `1_0`)."""
+    text = cell.strip()
+    if not text.isascii() or "_" in text:
+        raise ValueError(cell)
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(cell)
+    return value
+
+
+def _short(row: list[str]) -> str:
+    shown = repr(row)
+    return shown if len(shown) <= 80 else shown[:80] + "…"
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import stat
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from netem.traces import InputFileError, read_bounded_bytes
 from wiremote.config import build
 from wiremote.config.schema import Config, ConfigError, resolve
 from wiremote.nodes import events as ev
@@ -55,6 +57,10 @@ __all__ = [
 # A real-time run stops with datagrams still in flight: those sent in its last second are left
 # out of the link and sender figures (an arrival after the stop was never logged).
 IN_FLIGHT_NS = 1_000_000_000
+# The largest file read from a run directory (a day of 1 kHz robot ticks is about 8 GB of CSV in
+# all; one table of a long run fits below this) and the largest JSON file (run.json, sweep.json).
+MAX_RUN_FILE_BYTES = 4 << 30
+MAX_JSON_BYTES = 64 << 20
 
 
 class RunDirectoryError(ValueError):
@@ -126,12 +132,9 @@ def _parses(kind: type, cell: str) -> bool:
 def read_table(path: str | Path, columns: tuple[str, ...] = ()) -> Table:
     """The table in a CSV file. Missing: empty, with `columns`. Those `columns` must all be there."""
     path = Path(path)
-    if not path.exists():
+    if not path.exists() or _is_empty_file(path):
         return Table(path, tuple(columns), [])
-    try:
-        text = path.read_bytes().decode()
-    except (OSError, UnicodeDecodeError) as e:
-        raise RunDirectoryError(f"{path}: unreadable ({e})") from None
+    text = read_text(path)
     if text and not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]  # a torn last line: the writer died mid-line
     try:
@@ -148,6 +151,42 @@ def read_table(path: str | Path, columns: tuple[str, ...] = ()) -> Table:
         if len(row) != len(header):
             raise RunDirectoryError(f"{path}: line {n + 2}: {len(row)} cells, the header has {len(header)}")
     return Table(path, header, rows[1:])
+
+
+def _is_empty_file(path: Path) -> bool:
+    try:
+        st = path.stat()
+    except OSError:
+        return False  # read_text says why
+    return stat.S_ISREG(st.st_mode) and st.st_size == 0
+
+
+def read_text(path: str | Path, max_bytes: int = MAX_RUN_FILE_BYTES) -> str:
+    """A file of a run or sweep directory as text: a regular file only, read bounded and without
+    blocking, UTF-8 with no NUL byte; RunDirectoryError with one line naming the file."""
+    try:
+        data = read_bounded_bytes(str(path), max_bytes)
+    except InputFileError as e:
+        raise RunDirectoryError(str(e)) from None
+    if b"\0" in data:
+        raise RunDirectoryError(f"{path}: binary content, not what a run writes")
+    try:
+        return data.decode()
+    except UnicodeDecodeError as e:
+        raise RunDirectoryError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+
+
+def read_json(path: str | Path, max_bytes: int = MAX_RUN_FILE_BYTES) -> dict | None:
+    """The JSON object in a run or sweep directory's file; None for a torn one (not JSON: killed
+    while it was written). RunDirectoryError for a file that is no JSON object at all."""
+    text = read_text(path, max_bytes)
+    try:
+        value = json.loads(text)
+    except ValueError:  # JSONDecodeError, or a number too long to convert
+        return None
+    if not isinstance(value, dict):
+        raise RunDirectoryError(f"{path}: not a JSON object")
+    return value
 
 
 def _events_of(table: Table, kind: type) -> list:
@@ -323,13 +362,8 @@ def read_facts(directory: Path) -> dict:
     path = Path(directory) / layout.RUN_FACTS
     if not path.exists():
         return {}
-    try:
-        facts = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return {}
-    if not isinstance(facts, dict):
-        raise RunDirectoryError(f"{path}: not a JSON object")
-    return facts
+    facts = read_json(path, MAX_JSON_BYTES)
+    return {} if facts is None else facts
 
 
 def node_table(directory: Path, node: str, table: str, columns: tuple[str, ...] = ()) -> Table:
@@ -520,10 +554,14 @@ def read_sweep(directory: str | Path) -> SweepData:
     """The sweep in a directory."""
     directory = Path(directory)
     meta_path = directory / layout.SWEEP_META
-    try:
-        meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RunDirectoryError(f"{meta_path}: not JSON ({e})") from None
+    meta = read_json(meta_path) if meta_path.exists() else {}
+    if meta is None:
+        raise RunDirectoryError(f"{meta_path}: not JSON")
+    grid = meta.get("grid", {})
+    if not isinstance(grid, dict) or not all(isinstance(v, list) for v in grid.values()):
+        raise RunDirectoryError(f"{meta_path}: 'grid' is not an object of value lists")
     table = read_table(directory / layout.SWEEP_RESULTS)
+    if not table.columns:
+        raise RunDirectoryError(f"{directory / layout.SWEEP_RESULTS}: empty, no sweep results")
     rows = [dict(zip(table.columns, r, strict=True)) for r in table.rows]
     return SweepData(directory, meta, list(table.columns), rows)

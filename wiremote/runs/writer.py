@@ -8,14 +8,40 @@ record readable (at worst the last buffered rows are missing, never half a row).
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tomli_w
 
 from wiremote.runs import layout
 from wiremote.sim.simulator import SimResult
+
+
+def finite(value: Any) -> Any:
+    """`value` with every non-finite float (NaN, ±inf: an overflowed metric) as None, numpy scalars
+    and arrays as Python values: what JSON can carry."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [finite(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(finite(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return finite(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def json_text(value: Any, indent: int | None = None) -> str:
+    """The JSON of a summary or report, as printed (`--json`) and written (result.json, soak.json,
+    sweep.json): non-finite numbers are null, so the text is always valid JSON (never NaN)."""
+    return json.dumps(finite(value), indent=indent, allow_nan=False)
 
 
 class CsvLog:
@@ -81,14 +107,14 @@ def write_facts(directory: str | Path, fresh: bool = False, **facts) -> dict:
     recorded.update(facts)
     # Whole file at once, renamed into place: a kill leaves the old facts or the new, never half.
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(recorded, indent=2) + "\n")
+    tmp.write_text(json_text(recorded, indent=2) + "\n")
     os.replace(tmp, path)
     return recorded
 
 
 def write_result(directory: str | Path, summary: dict) -> None:
     """The run's summary, the `--json` object, as result.json."""
-    (Path(directory) / layout.RESULT).write_text(json.dumps(summary, indent=2) + "\n")
+    (Path(directory) / layout.RESULT).write_text(json_text(summary, indent=2) + "\n")
 
 
 def write_sim_run(out: str | Path, result: SimResult, summary: dict) -> Path:

@@ -7,18 +7,25 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+from netem.traces import InputFileError, read_bounded_bytes
 from wiremote.wire.codec import INSECURE_KEY, MIN_KEY_BYTES
+
+# The largest key file read: a key is a line of text (`secrets.token_hex(32)` is 64 bytes).
+MAX_KEY_FILE_BYTES = 4096
 
 
 def load_key(key_file: str | None, environ: Mapping[str, str], insecure: bool) -> bytes:
     """The shared key: --key-file, else $WIREMOTE_KEY_FILE, else $WIREMOTE_KEY; raises KeyMissing."""
     path = key_file or environ.get("WIREMOTE_KEY_FILE")
     if path:
+        # A regular file, bounded and non-blocking (a FIFO or /dev/zero is refused); an empty
+        # one is an error, never an unauthenticated or random key.
         try:
-            with open(path, "rb") as f:
-                key = f.read().strip()
-        except OSError as e:
-            raise KeyMissing(f"cannot read key file {path}: {e.strerror}") from None
+            key = read_bounded_bytes(path, MAX_KEY_FILE_BYTES).strip()
+        except InputFileError as e:
+            raise KeyMissing(f"key file: {e}") from None
+        if not key:
+            raise KeyMissing(f"key file {path} holds only whitespace, expected a key")
     elif environ.get("WIREMOTE_KEY"):
         key = environ["WIREMOTE_KEY"].strip().encode()
     elif insecure:
