@@ -37,12 +37,25 @@ from numpy.typing import NDArray
 MAX_INPUT_BYTES = 64 << 20
 
 
+# Every character str.splitlines() breaks a line at (and NUL): a message holding a user's text
+# (a file name, a config key) shows them escaped, so it stays the one line it is meant to be.
+_LINE_BREAKS = str.maketrans({c: repr(c)[1:-1] for c in "\0\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029"})
+
+
+def one_line(text: str) -> str:
+    """`text` with every line break (and NUL) escaped, as `repr` would: one line, whatever it holds."""
+    return text.translate(_LINE_BREAKS)
+
+
 class TraceError(ValueError):
     """A delay series that cannot be read."""
 
 
 class InputFileError(TraceError):
-    """A file that is not a readable, bounded, non-empty regular file."""
+    """A file that is not a readable, bounded, non-empty regular file; its message is one line."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
 
 
 def _kind(mode: int) -> str:

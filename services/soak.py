@@ -54,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
+from netem.traces import one_line
 from services.run import System, default_out_dir, free_ports
 from wiremote.analysis import metrics as m
 from wiremote.analysis.summary import deviation_of, summarise
@@ -79,6 +80,9 @@ KILLABLE = ("controller", "camera")
 
 class ScheduleError(ValueError):
     """A fault schedule that cannot be run; the command prints it as one line, exit 2."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
 
 
 FAULT_FIELDS = ("name", "kind", "at_s", "for_s", "link", "direction", "netem", "node")

@@ -459,3 +459,41 @@ def test_an_empty_out_directory_is_used(tmp_path, capsys):
     out.mkdir()
     assert main([*SIM, "--out", str(out), "--json"]) == 0
     assert (out / "result.json").exists()
+
+
+# -- JSON output is always JSON ---------------------------------------------------------------------
+
+
+def _strict(text: str):
+    def refuse(constant: str):
+        raise AssertionError(f"{constant} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_json_text_maps_non_finite_numbers_to_null():
+    import numpy as np
+
+    from wiremote.runs.writer import json_text
+
+    value = {
+        "a": float("nan"),
+        "b": [float("inf"), -float("inf"), 1.5],
+        "c": np.float64("nan"),
+        "d": (np.int64(3),),
+    }
+    assert _strict(json_text(value)) == {"a": None, "b": [None, None, 1.5], "c": None, "d": [3]}
+
+
+def test_report_json_of_a_result_with_overflowed_values_is_valid_json(tmp_path, pristine, capsys):
+    run = Path(shutil.copytree(pristine["run"], tmp_path / "run"))
+    result = json.loads((run / "result.json").read_text())
+    result["deviation_mm"]["rms"] = float("inf")  # as an overflowed metric was once written
+    result["links"]["controller_robot"]["loss"] = float("nan")
+    (run / "result.json").write_text(json.dumps(result))  # Python's json writes Infinity, NaN
+    assert main(["report", str(run), "--no-plots", "--json"]) == 0
+    shown = _strict(capsys.readouterr().out)["runs"][str(run)]
+    assert shown["deviation_mm"]["rms"] is None and shown["links"]["controller_robot"]["loss"] is None
+    assert main(["report", str(run), "--no-plots"]) == 0  # the table shows them as —
+    table = capsys.readouterr().out
+    assert "rms —" in table and "loss —% of" in table

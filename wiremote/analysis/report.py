@@ -24,6 +24,7 @@ from wiremote.runs.reader import (
     read_run,
     read_sweep,
 )
+from wiremote.runs.writer import finite
 from wiremote.topology import REVERSE_OF
 
 __all__ = [
@@ -82,6 +83,7 @@ def _result_json(directory: Path) -> dict | None:
         return None
     summary = read_json(path, MAX_JSON_BYTES)
     if summary is not None:
+        summary = finite(summary)  # Python's json reads NaN and Infinity: shown as null, as written now
         try:
             format_table({**summary, "wall_s": summary.get("wall_s") or 0.0})  # what report shows
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from netem.traces import InputFileError, read_bounded_bytes, read_bounded_text
+from netem.traces import InputFileError, one_line, read_bounded_bytes, read_bounded_text
 from wiremote.config.schema import _toml_value, parse_override, read_toml, resolve
 from wiremote.runs import layout
 from wiremote.runs.writer import json_text
@@ -60,6 +60,9 @@ MAX_RESULTS_BYTES = 1 << 30  # results.csv and sweep.json: 100 000 rows of a few
 
 class SweepError(ValueError):
     """Bad sweep input; the CLI prints the one line and exits with status 2."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
 
 
 # --- the grid -----------------------------------------------------------------------------------

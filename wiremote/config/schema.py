@@ -18,7 +18,7 @@ from typing import Any
 
 from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
-from netem.traces import InputFileError, read_bounded_text
+from netem.traces import InputFileError, one_line, read_bounded_text
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 
@@ -26,7 +26,7 @@ class ConfigError(ValueError):
     """A configuration value the run cannot use; `key` is the dotted key (or the file) at fault."""
 
     def __init__(self, key: str, message: str):
-        super().__init__(f"{key}: {message}")
+        super().__init__(one_line(f"{key}: {message}"))  # a key or file name may hold a newline
         self.key = key
 
 

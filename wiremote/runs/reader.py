@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from netem.traces import InputFileError, read_bounded_bytes
+from netem.traces import InputFileError, one_line, read_bounded_bytes
 from wiremote.config import build
 from wiremote.config.schema import Config, ConfigError, resolve
 from wiremote.nodes import events as ev
@@ -65,6 +65,9 @@ MAX_JSON_BYTES = 64 << 20
 
 class RunDirectoryError(ValueError):
     """Not a run directory, or one whose files are not what a run writes; one line, for the user."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
 
 
 # --- tables ---------------------------------------------------------------------------------------

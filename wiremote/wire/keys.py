@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from netem.traces import InputFileError, read_bounded_bytes
+from netem.traces import InputFileError, one_line, read_bounded_bytes
 from wiremote.wire.codec import INSECURE_KEY, MIN_KEY_BYTES
 
 # The largest key file read: a key is a line of text (`secrets.token_hex(32)` is 64 bytes).
@@ -43,4 +43,7 @@ def load_key(key_file: str | None, environ: Mapping[str, str], insecure: bool) -
 
 
 class KeyMissing(Exception):
-    """A service cannot start: no usable key (and not --insecure)."""
+    """A service cannot start: no usable key (and not --insecure); its message is one line."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(one_line(message))
