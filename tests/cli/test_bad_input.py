@@ -222,6 +222,9 @@ BAD: list[tuple[list[str], str]] = [
     (["report", "{sweep:sweep.json=garbage}", "--no-plots"], "sweep.json"),
     (["report", "{sweep:sweep.json=list}", "--no-plots"], "sweep.json"),
     (["report", "{sweep:sweep.json=grid5}", "--no-plots"], "sweep.json"),
+    (["report", "{sweep}", "--metric", "bogus", "--no-plots"], "--metric bogus"),
+    (["report", "{sweep}", "--x", "bogus"], "--x bogus"),
+    (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--scheduler", "xx:://"], "--scheduler"),
     ([*RESUME, "{sweep:results.csv=binary}"], "results.csv"),
     ([*RESUME, "{sweep:results.csv=norepeat}"], "results.csv"),
     ([*RESUME, "{sweep:sweep.json=garbage}"], "sweep.json"),
@@ -380,7 +383,7 @@ def test_bad_input_is_one_line_and_exit_2(args, fragment, tmp_path, pristine, mo
     monkeypatch.setattr("services.run.System.start", must_not_start)
     monkeypatch.setattr("wiremote.sim.simulator.simulate", must_not_start)
     monkeypatch.setattr("wiremote.analysis.sweep._run_local", must_not_start)
-    monkeypatch.setattr("services.base.asyncio.Runner", must_not_start)
+    monkeypatch.setattr("services.base.ServiceClock", must_not_start)  # made once the key is read
     monkeypatch.setattr("netem.cli._run_loop", must_not_start)
     capsys.readouterr()
     try:
@@ -497,3 +500,17 @@ def test_report_json_of_a_result_with_overflowed_values_is_valid_json(tmp_path, 
     assert main(["report", str(run), "--no-plots"]) == 0  # the table shows them as —
     table = capsys.readouterr().out
     assert "rms —" in table and "loss —% of" in table
+
+
+def test_collect_of_corrupt_logs_is_one_line(tmp_path, pristine, capsys):
+    """collect reads the nodes' logs bounded: a binary one is one line (exit 1: the run failed)."""
+    from wiremote.runs import layout
+    from wiremote.topology import NODES
+
+    run = Path(shutil.copytree(pristine["run"], tmp_path / "run"))
+    for node in NODES:
+        (run / layout.stats_file(node)).write_text("{}\n")
+        CORRUPTIONS["binary"](run / layout.node_file(node, layout.TX))
+    assert main(["collect", str(run), "--timeout", "1", "--set", "warmup_s=0.1"]) == 1
+    out, err = capsys.readouterr()
+    assert out == "" and len(err.strip().splitlines()) == 1 and "binary" in err, err

@@ -55,6 +55,7 @@ DEFAULT_METRICS = ("deviation_mm.rms", "deviation_mm.p95")
 # Limits of one sweep: every run is planned (and its RunSpec held) before the first one starts.
 MAX_REPEATS = 10_000
 MAX_RUNS = 100_000
+DASK_CONNECT_TIMEOUT_S = 10.0
 MAX_RESULTS_BYTES = 1 << 30  # results.csv and sweep.json: 100 000 rows of a few kB each fit
 
 
@@ -479,7 +480,11 @@ def _run_dask(pending: list[RunSpec], address: str, finished, progress) -> None:
         from dask.distributed import Client, as_completed
     except ImportError:
         raise SweepError("--scheduler needs Dask: pip install 'wiremote[cluster]'") from None
-    with Client(address) as client, _bar(len(pending), progress) as bar:
+    try:
+        client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
+    except (OSError, ValueError, TypeError) as e:  # unreachable, or not an address
+        raise SweepError(f"--scheduler {address}: cannot connect ({e})") from None
+    with client, _bar(len(pending), progress) as bar:
         # pure=False: two specs never share a result, even if Dask would hash them alike.
         futures = {client.submit(run_one, s, pure=False): s for s in pending}
         for future in as_completed(list(futures)):

@@ -72,6 +72,15 @@ def cmd_report(args) -> int:
         return 2
     runs = [x for x in loaded if isinstance(x, RunData)]
     sweeps = [x for x in loaded if isinstance(x, SweepData)]
+    for s in sweeps:
+        unknown = [name for name in metrics if name not in s.columns]
+        if unknown:
+            print(
+                f"wiremote report: --metric {unknown[0]}: not a column of {s.directory}'s results "
+                f"(e.g. {', '.join(c for c in s.columns if c.startswith('deviation_mm.'))})",
+                file=sys.stderr,
+            )
+            return 2
     out = Path(args.out) if args.out else None
     figures: list[Path] = []
     if not args.no_plots:
