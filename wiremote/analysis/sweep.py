@@ -186,7 +186,7 @@ def _cell_text(value: Any) -> str:
     if isinstance(value, float):
         return repr(float(value))  # exact round trip
     if isinstance(value, (list, dict)):
-        return json.dumps(value)
+        return json_text(value)
     return str(value)
 
 
