@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -18,6 +17,7 @@ from wiremote.analysis.report import (
 )
 from wiremote.analysis.summary import format_table
 from wiremote.analysis.sweep import format_cells
+from wiremote.runs.writer import json_text
 
 
 def register(subparsers, add_run_options) -> None:
@@ -72,6 +72,15 @@ def cmd_report(args) -> int:
         return 2
     runs = [x for x in loaded if isinstance(x, RunData)]
     sweeps = [x for x in loaded if isinstance(x, SweepData)]
+    for s in sweeps:
+        unknown = [name for name in metrics if name not in s.columns]
+        if unknown:
+            print(
+                f"wiremote report: --metric {unknown[0]}: not a column of {s.directory}'s results "
+                f"(e.g. {', '.join(c for c in s.columns if c.startswith('deviation_mm.'))})",
+                file=sys.stderr,
+            )
+            return 2
     out = Path(args.out) if args.out else None
     figures: list[Path] = []
     if not args.no_plots:
@@ -94,7 +103,7 @@ def cmd_report(args) -> int:
             "cells": sweep_cells(s, metrics),
         }
     if args.json:
-        print(json.dumps(result))
+        print(json_text(result))
         return 0
     for run in runs:
         print(f"== {run.directory} ({run.summary_source})")

@@ -18,6 +18,7 @@ from typing import Any
 
 from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
+from netem.traces import InputFileError, one_line, read_bounded_text
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 __all__ = [
@@ -47,7 +48,7 @@ class ConfigError(ValueError):
     """A configuration value the run cannot use; `key` is the dotted key (or the file) at fault."""
 
     def __init__(self, key: str, message: str):
-        super().__init__(f"{key}: {message}")
+        super().__init__(one_line(f"{key}: {message}"))  # a key or file name may hold a newline
         self.key = key
 
 
@@ -394,17 +395,54 @@ def unflatten(flat: dict[str, Any]) -> dict:
     return tree
 
 
+# A TOML literal begins so: a value written so that does not parse is a mistake, not a string.
+_LITERAL_START = ('"', "'", "[", "{")
+
+
 def parse_override(item: str) -> tuple[str, Any]:
-    """KEY=VALUE: the value is read as a TOML literal (3, 2.5, true, [1, 2]), else as a string."""
+    """KEY=VALUE: the value is read as one whole TOML literal (3, 2.5, true, [1, 2]), else as a
+    string; a control character (a newline would start a second TOML line, silently dropped) or a
+    quoted or bracketed value that does not parse is refused."""
     key, sep, raw = item.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise ConfigError(item, "expected KEY=VALUE")
+        raise ConfigError(_shown(item), "expected KEY=VALUE")
+    bad = next((c for c in item if ord(c) < 0x20 and c != "\t" or ord(c) == 0x7F), None)
+    if bad is not None:
+        raise ConfigError(_shown(key), f"a control character ({bad!r}) in the value, expected one line")
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key, value
+        parsed = tomllib.loads(f"v = {raw}")
+    except tomllib.TOMLDecodeError as e:
+        if raw.strip().startswith(_LITERAL_START):
+            raise ConfigError(key, f"expected a TOML value, got {raw.strip()!r} ({e})") from None
+        return key, raw
+    if set(parsed) != {"v"}:  # unreachable without a newline; kept as the guarantee
+        raise ConfigError(key, f"expected one value, got {raw!r}")
+    return key, parsed["v"]
+
+
+def _shown(text: str, limit: int = 80) -> str:
+    """`text` as one short line for an error message."""
+    shown = repr(text)[1:-1]
+    return shown if len(shown) <= limit else shown[:limit] + "…"
+
+
+# The largest configuration file read (the full default one is under 6 kB).
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def read_toml(file: str | Path, max_bytes: int = MAX_CONFIG_BYTES) -> dict:
+    """The TOML table in `file`, read bounded and without blocking (a regular file only, never a
+    FIFO or a device); raises ConfigError naming the file with one line."""
+    try:
+        text = read_bounded_text(str(file), max_bytes)
+    except InputFileError as e:
+        reason = str(e).removeprefix(f"cannot read {file}: ")
+        raise ConfigError(str(file), f"cannot read: {reason}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(str(file), f"not valid TOML: {e}") from None
 
 
 class Config:
@@ -439,13 +477,7 @@ def resolve(
     if base:
         given.update(flatten(base))
     if file is not None:
-        try:
-            with open(file, "rb") as f:
-                given.update(flatten(tomllib.load(f)))
-        except OSError as e:
-            raise ConfigError(str(file), f"cannot read: {e.strerror}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(str(file), f"not valid TOML: {e}") from None
+        given.update(flatten(read_toml(file)))
     for item in overrides:
         key, value = parse_override(item)
         given[key] = value
