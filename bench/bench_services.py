@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 from netem.scheduler import lower_timer_slack  # noqa: E402
 from services.run import System, realtime_summary  # noqa: E402
-from wiremote.config.schema import resolve  # noqa: E402
+from wiremote.config.resolution import resolve  # noqa: E402
 from wiremote.nodes.clock import ClockSpec  # noqa: E402
 from wiremote.runs.reader import read_table  # noqa: E402
 

@@ -35,6 +35,7 @@ import logging
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
+from netem.http import MAX_HEADER_BYTES, REQUEST_TIMEOUT_S, HttpError, http_response, read_request
 from netem.proxy import DELAY_BIN_EDGES_MS, Address, UdpProxy
 
 log = logging.getLogger(__name__)
@@ -130,7 +131,7 @@ class MetricsServer:
     """`GET /metrics` (and nothing else) over HTTP/1.1 on asyncio streams, one request per connection.
 
     `render()` returns the exposition; it runs on the event loop thread. Requests are read with
-    the control API's bounds (`netem.control.read_request`), so a bad one gets a 4xx.
+    the control API's bounds (`netem.http.read_request`), so a bad one gets a 4xx.
     """
 
     def __init__(self, address: Address, render: Callable[[], bytes]):
@@ -149,7 +150,6 @@ class MetricsServer:
 
     async def start(self) -> None:
         """Listen on `address`."""
-        from netem.control import MAX_HEADER_BYTES
 
         self._server = await asyncio.start_server(
             self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
@@ -162,7 +162,6 @@ class MetricsServer:
             await self._server.wait_closed()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        from netem.control import REQUEST_TIMEOUT_S, HttpError, http_response, read_request
 
         try:
             try:

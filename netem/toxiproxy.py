@@ -24,6 +24,7 @@ import socket
 from dataclasses import dataclass, field
 from typing import Any
 
+from netem.http import MAX_JSON_DEPTH, json_depth
 from netem.profile import Profile, ProfileError, parse_profile
 from netem.proxy import Address, ProxyConfig, UdpProxy
 
@@ -441,7 +442,6 @@ def _toxicity(spec: dict[str, Any], default: float) -> float:
 
 
 def _json(body: bytes) -> Any:
-    from netem.control import MAX_JSON_DEPTH, json_depth
 
     try:
         text = body.decode("utf-8")

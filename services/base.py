@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from netem.proxy import Address, RateLimitedLog
+from services.args import address
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.nodes.clock import ClockSpec
@@ -376,13 +377,6 @@ def bind_udp(address: Address) -> socket.socket:
 
 
 # --- command-line plumbing shared by the three services -------------------------------------
-
-
-def address(text: str) -> Address:
-    try:
-        return Address.parse(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def add_service_options(parser: argparse.ArgumentParser, peers: tuple[str, ...]) -> None:

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from netem.proxy import Address
+from services.args import address
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
@@ -38,8 +39,6 @@ PATH_EVERY_S = 2.0  # the reference path again, for a client that connected afte
 
 def add_foxglove_option(parser) -> None:
     """--foxglove H:P, the live view of `run` and of each service; needs the foxglove extra."""
-    from services.base import address
-
     parser.add_argument(
         "--foxglove",
         type=address,

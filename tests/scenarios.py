@@ -3,7 +3,7 @@
 import pytest
 
 from wiremote.analysis.summary import sim_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.sim.simulator import simulate
 
 IDEAL = [

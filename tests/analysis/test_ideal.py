@@ -5,7 +5,7 @@ import json
 import pytest
 
 from wiremote.analysis import ideal
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 
 
 @pytest.fixture

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from wiremote.cli.main import main
-from wiremote.config.schema import SCHEMA, default_toml, json_schema, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import SCHEMA, default_toml, json_schema
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
 PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"

@@ -13,7 +13,8 @@ import pytest
 
 from wiremote.cli.main import main
 from wiremote.config import build
-from wiremote.config.schema import SCHEMA, ConfigError, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import SCHEMA, ConfigError
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
 OPTIMAL_TOO_SLOW = ["--set", "sender.strategy=optimal", "--set", "sender.max_period_ms=150"]

@@ -7,7 +7,8 @@ import tomllib
 import pytest
 
 from wiremote.cli.main import main
-from wiremote.config.schema import ConfigError, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import ConfigError
 
 
 def test_reverse_copies_the_propagation_never_the_queue():

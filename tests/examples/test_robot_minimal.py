@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from wiremote.config import build
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.runs.reader import read_table
 
 ROBOT = Path(__file__).parents[2] / "examples" / "robot_minimal.py"

@@ -10,8 +10,9 @@ import json
 
 import pytest
 
-from netem import control
-from netem.control import MAX_CONNECTIONS, MAX_JSON_DEPTH, ControlServer, is_loopback, json_depth
+from netem import http
+from netem.control import MAX_CONNECTIONS, ControlServer, is_loopback
+from netem.http import MAX_JSON_DEPTH, json_depth
 from netem.proxy import Address, ProxyConfig, UdpProxy
 
 TOKEN = "0123456789abcdef0123456789abcdef"
@@ -132,7 +133,7 @@ def test_json_depth_skips_strings():
 @pytest.mark.parametrize(
     "data, status",
     [
-        (b"GET /" + b"a" * (control.MAX_REQUEST_LINE_BYTES + 1) + b" HTTP/1.1\r\n\r\n", 414),
+        (b"GET /" + b"a" * (http.MAX_REQUEST_LINE_BYTES + 1) + b" HTTP/1.1\r\n\r\n", 414),
         (b"GET /stats HTTP/1.1\r\n" + b"".join(b"X-%d: 1\r\n" % i for i in range(40)) + b"\r\n", 431),
         (b"GET /stats HTTP/1.1\r\nX: " + b"a" * 10_000 + b"\r\n\r\n", 413),
     ],

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 from netem import ProfileError, parse_profile, traces
-from netem.control import ControlServer, HttpError
+from netem.control import ControlServer
+from netem.http import HttpError
 from netem.proxy import Address, ProxyConfig, UdpProxy
 from netem.traces import InputFileError, load_delay_series, read_bounded_bytes
 

@@ -34,7 +34,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from wiremote.config.build import controller_node, robot_node
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.nodes import events as ev
 from wiremote.nodes.clock import next_slot_ns
 from wiremote.nodes.cuts import CUTS, STAGE_PARTS, STEPS, Placement

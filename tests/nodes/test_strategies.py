@@ -26,7 +26,7 @@ import pytest
 from netem import LinkModel, parse_profile
 from wiremote.analysis import metrics as m
 from wiremote.analysis.summary import sim_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.nodes.strategies import AcpParams, AgeControl, FixedPeriod, make_strategy
 from wiremote.sim.simulator import simulate
 from wiremote.sim.strategy_loop import drive

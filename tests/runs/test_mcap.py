@@ -9,7 +9,7 @@ import sys
 import pytest
 from mcap.reader import make_reader
 
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.runs import layout
 from wiremote.runs.mcap_log import SCHEMAS, link_topic
 from wiremote.runs.reader import read_table

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
 from wiremote.runs.reader import RunDirectoryError, read_run, read_table

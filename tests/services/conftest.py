@@ -1,7 +1,7 @@
 import pytest
 
 from services.run import System, realtime_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 
 
 @pytest.fixture

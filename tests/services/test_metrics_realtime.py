@@ -9,7 +9,7 @@ import urllib.request
 import pytest
 
 from services.run import System
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.runs import layout
 from wiremote.runs.reader import read_table
 from wiremote.topology import NODES, PROXY_OF

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from wiremote.analysis.summary import sim_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.nodes.clock import ClockSpec
 from wiremote.nodes.messages import SyncReply, SyncRequest
 from wiremote.runs import layout

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from services.soak import Schedule, soak
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 
 ROOT = Path(__file__).resolve().parents[2]
 DURATION_S = 60

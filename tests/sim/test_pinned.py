@@ -27,7 +27,7 @@ from pathlib import Path
 import pytest
 
 from wiremote.analysis.summary import sim_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.sim.simulator import simulate
 
 # The pinned figures. To rewrite them on purpose:

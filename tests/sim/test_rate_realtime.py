@@ -16,7 +16,7 @@ import pytest
 
 from services.run import System, realtime_summary
 from tests.scenarios import run_sim
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 
 pytestmark = pytest.mark.realtime
 

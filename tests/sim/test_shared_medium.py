@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.sim.simulator import simulate
 
 SERVICE_MS = 3.0

@@ -14,7 +14,7 @@ import pytest
 import wiremote.sim.simulator as simulator
 from netem import LinkModel, parse_profile
 from wiremote.analysis.summary import sim_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 
 UNSIZED = [
     "delay 3ms 1ms order fifo",

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 import wiremote.sim.simulator as simulator
 from tests.wire.test_codec import strategy_for
 from wiremote.config import build
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.nodes.messages import (
     AppliedCommand,
     ModelledPose,

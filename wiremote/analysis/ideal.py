@@ -27,7 +27,8 @@ import numpy as np
 
 from wiremote.analysis import metrics as m
 from wiremote.config import build
-from wiremote.config.schema import SCHEMA, Config, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import SCHEMA, Config
 from wiremote.sim.simulator import simulate
 from wiremote.topology import LINKS
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from wiremote.analysis import figures as fg
 from wiremote.analysis.summary import deviation_of, format_table, summarise
 from wiremote.analysis.sweep import cell_summaries
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.runs import layout
 from wiremote.runs.reader import (
     MAX_JSON_BYTES,

@@ -44,7 +44,8 @@ import numpy as np
 
 from netem.traces import InputFileError, one_line, read_bounded_bytes, read_bounded_text
 from wiremote.analysis.metrics import FLAG_MARK, PROGRESS_FLAG_RATIO
-from wiremote.config.schema import _toml_value, parse_override, read_toml, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import _toml_value, parse_override, read_toml
 from wiremote.runs import layout
 from wiremote.runs.writer import json_text
 

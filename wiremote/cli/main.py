@@ -10,7 +10,8 @@ import time
 from netem.cli import bounded_int
 from netem.cli import register as register_netem_commands
 from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
-from wiremote.config.schema import Config, ConfigError, default_toml, json_schema, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import Config, ConfigError, default_toml, json_schema
 from wiremote.runs.writer import json_text
 from wiremote.wire.keys import KeyMissing, load_key
 

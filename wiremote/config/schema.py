@@ -39,7 +39,7 @@ __all__ = [
     "default_toml",
     "flatten",
     "parse_override",
-    "resolve",
+    "resolve_values",
     "unflatten",
 ]
 
@@ -464,7 +464,7 @@ class Config:
         return self._values[f"links.{name}"]
 
 
-def resolve(
+def resolve_values(
     file: str | Path | None = None,
     overrides: Iterable[str] = (),
     *,
@@ -472,7 +472,8 @@ def resolve(
     duration_s: float | None = None,
     base: dict | None = None,
 ) -> Config:
-    """Defaults ← file ← overrides ← --seed/--duration, validated."""
+    """Defaults ← file ← overrides ← --seed/--duration, each key checked and the cross-key checks
+    done; `wiremote.config.resolution.resolve` then builds the run to check what only building shows."""
     given: dict[str, Any] = {}
     if base:
         given.update(flatten(base))
@@ -507,13 +508,7 @@ def resolve(
             shared = resolved[f"links.{forward}_medium"] == "shared"
             resolved[f"links.{reverse}"] = _propagation_text(resolved[f"links.{forward}"], shared)
     _check_consistency(resolved)
-    config = Config(resolved)
-    # Last, build (without running) everything a run builds, so that whatever the
-    # per-key and cross-key checks above miss still fails here, naming its key.
-    from wiremote.config.build import check
-
-    check(config)
-    return config
+    return Config(resolved)
 
 
 def _propagation_text(profile_text: str, shared: bool) -> str:

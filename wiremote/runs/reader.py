@@ -31,7 +31,8 @@ import numpy as np
 
 from netem.traces import InputFileError, one_line, read_bounded_bytes
 from wiremote.config import build
-from wiremote.config.schema import Config, ConfigError, resolve
+from wiremote.config.resolution import resolve
+from wiremote.config.schema import Config, ConfigError
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
 from wiremote.sim.simulator import SimResult
