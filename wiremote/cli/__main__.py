@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK
 """`python -m wiremote.cli`: the same as the `wiremote` console script."""
 
 import sys

@@ -192,8 +192,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def complete(parser: argparse.ArgumentParser) -> None:
+    """Answer the shell's completion request and exit, if this process is one and argcomplete is installed.
+
+    argcomplete's shell hook sets `_ARGCOMPLETE`; without it, nothing is imported, so a normal start
+    pays nothing for completion (`pip install 'wiremote[completion]'`).
+    """
+    if "_ARGCOMPLETE" not in os.environ:
+        return
+    try:
+        import argcomplete
+    except ImportError:  # a hook left from an install with the extra: run the command as typed
+        return
+    argcomplete.autocomplete(parser)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    if argv is None:  # a shell's completion request comes through the environment, for sys.argv
+        complete(parser)
     args = parser.parse_args(argv)
     try:
         if getattr(args, "print_config", False):
