@@ -12,7 +12,6 @@ import json
 import math
 import signal
 import socket
-import struct
 import sys
 import time
 
@@ -22,7 +21,6 @@ VERSION, MAC_BYTES, MAX_DATAGRAM_BYTES, WINDOW = 1, 32, 1400, 64
 LIFESPAN_NS = {"wheel_command": 500_000_000, "sync_request": 2_000_000_000}
 PAYLOAD_LEN = {"wheel_command": 2, "sync_request": 0}  # the only streams a controller sends a cut-5 robot
 REASONS = ("malformed", "auth", "replay", "stale")
-TRUTH = struct.Struct("<4sq5d")  # b"WRT1", t_ns, x_mm, y_mm, theta_rad, left_mm_s, right_mm_s
 
 
 def send(sock, data, to):
@@ -47,7 +45,7 @@ class Robot:
             raise ValueError(f"--start {args.start}: expected X,Y,THETA (finite numbers)")
         self.wheels, self.command, self.applied, self.echoes = (0.0, 0.0), None, [], []
         self.streams = {}  # stream -> (epoch, highest seq, the window's accepted seqs, newest sent_ns)
-        self.seq = {"status": 0, "sync_reply": 0}
+        self.seq = {"status": 0, "sync_reply": 0, "truth": 0}
         self.controller = None  # where the latest authentic datagram came from
         names = ("commands_received", "sync_replies_sent", "statuses_sent", "watchdog_stops")
         self.counts = dict.fromkeys(names, 0) | {"rejected": dict.fromkeys(REASONS, 0)}
@@ -127,7 +125,8 @@ class Robot:
             self.counts["statuses_sent"] += 1
         self.echoes.clear()
         if self.args.truth:
-            send(sock, TRUTH.pack(b"WRT1", now, *self.pose, *self.wheels), self.args.truth)
+            # Signed like every stream: payload [x_mm, y_mm, theta_rad, left_mm_s, right_mm_s].
+            send(sock, self.sign("truth", now, [*self.pose, *self.wheels]), self.args.truth)
 
 
 def main(argv=None):

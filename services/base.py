@@ -15,7 +15,16 @@ outputs to the socket and the log. It makes no decision of its own.
 - Nothing received can raise out of `datagram_received`: rejected datagrams are
   counted by reason, written to the node's Rejected log and (rate-limited) to stderr.
 - Logs: one CSV per record type in the run directory, flushed every 100 ms in
-  whole lines, so a killed process leaves every flushed record readable.
+  whole lines, so a killed process leaves every flushed record readable. A log
+  that cannot be written (a full disk, an unwritable directory) stops all
+  logging, says so on one stderr line and stops the service with exit status 1:
+  a run whose records are incomplete must not look like a finished one.
+- Rejected datagrams are all counted (the codec's `rejected`, the service's
+  `counts`), but at most REJECT_LOG_PER_S a second and REJECT_LOG_CAP in all are
+  written to `<node>.Rejected.csv`; the rest are counted in `rejected_unlogged`
+  (stats), which the summary adds back.
+- The run directory is held with a lock file per node (`.<node>.lock`, flock):
+  a second process of the same node on one directory is refused.
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import fcntl
 import ipaddress
 import json
 import logging
@@ -36,6 +46,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, cast
 
+from netem.cli import bounded_int, one_line_errors
 from netem.proxy import Address, RateLimitedLog
 from services.args import address
 from wiremote.config.schema import Config
@@ -43,8 +54,8 @@ from wiremote.nodes import events as ev
 from wiremote.nodes.clock import ClockSpec
 from wiremote.runs import layout
 from wiremote.runs.layout import RX_COLUMNS, TX_COLUMNS
-from wiremote.runs.writer import CsvLog
-from wiremote.wire.codec import Codec, ProtocolError
+from wiremote.runs.writer import CsvLog, LogWriteError
+from wiremote.wire.codec import NETWORK_STREAMS, Codec, ProtocolError
 from wiremote.wire.keys import KeyMissing, load_key
 
 log = logging.getLogger("wiremote.services")
@@ -54,6 +65,13 @@ SOCKET_BUFFER_BYTES = 1 << 20
 SPIN_BELOW_NS = 300_000  # a loop timer this close to its deadline finishes by spinning
 EXIT_USAGE = 2
 RESOLVE_RETRY_S = 0.2  # a peer given by name (compose service, host name) is looked up until found
+EXIT_FAILED = 1
+# Rejected.csv under a flood: every rejection is counted, at most this many a second and in all logged.
+REJECT_LOG_PER_S = 100
+REJECT_LOG_CAP = 10_000
+# What an epoch may be: the wire carries it as a non-negative int64.
+MAX_EPOCH = (1 << 63) - 1
+MAX_SPIN_US = 1_000_000
 
 
 class ServiceClock:
@@ -79,7 +97,11 @@ class ServiceClock:
 
 
 class RunLogs:
-    """The node's CSV logs; safe to write from the loop and the robot's tick thread."""
+    """The node's CSV logs; safe to write from the loop and the robot's tick thread.
+
+    The first write that fails stops every log of the node (`failed` says why) and calls
+    `on_failure(message)` once; later rows are dropped. OSError from the constructor: the
+    directory cannot be made."""
 
     def __init__(self, directory: Path | None, node: str):
         self.directory = directory
@@ -87,21 +109,31 @@ class RunLogs:
         self.lock = threading.Lock()
         self._logs: dict[str, CsvLog] = {}
         self.live: Any = None  # a services.live.LiveView that also gets every row (--foxglove)
+        self.failed: str | None = None
+        self.on_failure = lambda message: None
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
+
+    def _fail(self, e: OSError) -> None:
+        if self.failed is None:
+            self.failed = str(e) if isinstance(e, LogWriteError) else f"cannot write logs: {e}"
+            self.on_failure(self.failed)
 
     def write(self, table: str, columns: tuple[str, ...], row, file_name: str | None = None) -> None:
         """One row of the node's table (`<node>.<table>.csv`, or `file_name` in the run directory)."""
         if self.live is not None:
             self.live.row(self.node, table, dict(zip(columns, row, strict=True)))
-        if self.directory is None:
+        if self.directory is None or self.failed is not None:
             return
         with self.lock:
-            csv = self._logs.get(table)
-            if csv is None:
-                path = self.directory / (file_name or layout.node_file(self.node, table))
-                csv = self._logs[table] = CsvLog(path, columns, 4096)
-            csv.write(row)
+            try:
+                csv = self._logs.get(table)
+                if csv is None:
+                    path = self.directory / (file_name or layout.node_file(self.node, table))
+                    csv = self._logs[table] = CsvLog(path, columns, 4096)
+                csv.write(row)
+            except OSError as e:
+                self._fail(e)
 
     def event(self, event) -> None:
         self.write(type(event).__name__, event._fields, event)
@@ -109,13 +141,33 @@ class RunLogs:
     def flush(self) -> None:
         with self.lock:
             for csv in self._logs.values():
-                csv.flush()
+                try:
+                    csv.flush()
+                except OSError as e:
+                    self._fail(e)
 
     def close(self) -> None:
         with self.lock:
             for csv in self._logs.values():
-                csv.close()
+                try:
+                    csv.close()
+                except OSError as e:
+                    self._fail(e)
             self._logs.clear()
+
+
+def lock_directory(directory: Path, name: str) -> int:
+    """Hold `directory/.<name>.lock` (flock, exclusive) for the life of the process; its fd.
+
+    OSError with one line if another process holds it (the directory is in use)."""
+    path = directory / f".{name}.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise OSError(f"{directory} is in use by another {name} process ({path.name} is locked)") from None
+    return fd
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -164,10 +216,17 @@ class Service:
         self._timer: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = asyncio.Event()
+        self.exit_status = 0
+        self.rejected_unlogged: Counter[str] = Counter()
+        self._reject_second = -1
+        self._reject_logged_in_second = 0
+        self._reject_logged = 0
 
     # --- lifecycle ----------------------------------------------------------------
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
+        loop = self._loop
+        self.logs.on_failure = lambda message: loop.call_soon_threadsafe(self.fail, message)
         self.sock = bind_udp(self.listen)
         self._transport, _ = await self._loop.create_datagram_endpoint(
             lambda: _Protocol(self), sock=self.sock
@@ -208,8 +267,21 @@ class Service:
             self._transport.close()
         self.write_stats()
         if self.metrics is not None and self.logs.directory is not None:  # the run's last values
-            (self.logs.directory / f"{self.name}.metrics.prom").write_bytes(self.metrics.render())
+            path = self.logs.directory / f"{self.name}.metrics.prom"
+            try:
+                path.write_bytes(self.metrics.render())
+            except OSError as e:
+                if self.logs.failed is None:
+                    self.fail(f"cannot write {path}: {e.strerror or e}")
         self.logs.close()
+
+    def fail(self, message: str) -> None:
+        """Stop the service with exit status 1, saying why on one stderr line (once)."""
+        self._stop.set()
+        if self.exit_status == 0:
+            self.exit_status = EXIT_FAILED
+            with contextlib.suppress(OSError):  # stderr may be a file on the disk that just filled
+                print(f"wiremote {self.name}: {message}", file=sys.stderr, flush=True)
 
     async def _flush_periodically(self) -> None:
         while True:
@@ -223,9 +295,20 @@ class Service:
             "node": self.name,
             "accepted": self.codec.accepted,
             "rejected": dict(self.codec.rejected),
+            "rejected_unlogged": dict(self.rejected_unlogged),
             "counts": dict(self.counts),
+            "log_failure": self.logs.failed,
         }
-        (self.logs.directory / layout.stats_file(self.name)).write_text(json.dumps(stats, indent=2) + "\n")
+        path = self.logs.directory / layout.stats_file(self.name)
+        tmp = path.with_name(path.name + ".tmp")
+        try:  # whole or not at all: `collect` takes this file as the node's last word
+            tmp.write_text(json.dumps(stats, indent=2) + "\n")
+            os.replace(tmp, path)
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            if self.logs.failed is None:
+                self.fail(f"cannot write {path}: {e.strerror or e}")
 
     # --- input ----------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr) -> None:
@@ -233,7 +316,7 @@ class Service:
         message: Any  # a stage or status message: every one carries seq and sent_ns
         try:
             with self.lock:  # the codec reads the node's PeerClocks
-                sender, message = self.codec.decode(data, now_ns)
+                sender, message = self.codec.decode(data, now_ns, NETWORK_STREAMS)
         except ProtocolError as e:
             self.reject(now_ns, e.reason, f"{addr[0]}:{addr[1]} {e.detail}")
             return
@@ -252,8 +335,17 @@ class Service:
         self.arm_timer()
 
     def reject(self, now_ns: int, reason: str, detail: str) -> None:
+        """Count a refused datagram; log it unless over REJECT_LOG_PER_S this second or REJECT_LOG_CAP."""
         self.counts[f"rejected_{reason}"] += 1
-        self.logs.event(ev.Rejected(now_ns, reason, detail))
+        second = time.monotonic_ns() // 1_000_000_000
+        if second != self._reject_second:
+            self._reject_second, self._reject_logged_in_second = second, 0
+        if self._reject_logged_in_second < REJECT_LOG_PER_S and self._reject_logged < REJECT_LOG_CAP:
+            self._reject_logged_in_second += 1
+            self._reject_logged += 1
+            self.logs.event(ev.Rejected(now_ns, reason, detail))
+        else:
+            self.rejected_unlogged[reason] += 1
         self.events_log.warning(reason, "%s", detail)
 
     def count_internal(self, exc: Exception) -> None:
@@ -412,13 +504,14 @@ def add_service_options(parser: argparse.ArgumentParser, peers: tuple[str, ...])
     )
     parser.add_argument(
         "--epoch",
-        type=int,
+        type=bounded_int(0, MAX_EPOCH),
         default=None,
-        help="this process's protocol epoch (default: the wall clock in ns)",
+        help=f"this process's protocol epoch, 0 … {MAX_EPOCH} (default: the wall clock in ns)",
     )
     from services.live import add_foxglove_option
 
     add_foxglove_option(parser)
+    one_line_errors(parser)
 
 
 def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int:
@@ -451,7 +544,14 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             return EXIT_USAGE
         where = f"ws://{args.foxglove.host}:{live.port}"
         print(f"wiremote {name}: Foxglove live view on {where}", file=sys.stderr, flush=True)
-    logs = RunLogs(Path(args.out) if args.out else None, name)
+    try:
+        logs = RunLogs(Path(args.out) if args.out else None, name)
+        lock_fd = lock_directory(logs.directory, name) if logs.directory is not None else None
+    except OSError as e:
+        print(f"wiremote {name}: {e}", file=sys.stderr)
+        if live is not None:
+            live.close()
+        return EXIT_FAILED
     logs.live = live
     epoch = args.epoch if args.epoch is not None else time.time_ns()  # only has to grow across restarts
 
@@ -477,7 +577,9 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             await service.stop()
             if logs.live is not None:
                 logs.live.close()
-        return 0
+            if logs.failed is not None:  # the last flush, at stop, may be the one that failed
+                service.fail(logs.failed)
+        return service.exit_status
 
     loop_factory = None  # asyncio.run's own loop
     try:
@@ -491,6 +593,9 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
             return runner.run(serve())
     except OSError as e:
         print(f"wiremote {name}: {e}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     except KeyboardInterrupt:
         return 0
+    finally:
+        if lock_fd is not None:
+            os.close(lock_fd)

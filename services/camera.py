@@ -1,8 +1,11 @@
 """The camera service: captures the robot's true pose at `camera.fps` and sends observations.
 
 The true pose comes from the robot service over a direct UDP channel (`--truth`,
-where this service listens): physics, not the network under study, so it is
-neither impaired nor authenticated, only validated. Each truth datagram carries
+where this service listens): physics, not the network under study, so it is not
+impaired; it is authenticated with the run's key like every stream (the codec's
+`truth` stream: MAC, replay window, staleness, and a bound on how far a timestamp
+may lead the robot host's clock), so a datagram from anyone else is counted as
+rejected by reason and moves nothing. Each truth datagram carries
 the world's pose and actual wheel speeds just after a robot tick; at a capture
 the camera extrapolates the latest one by the time since it arrived, with the
 same kinematics the world integrates (World.pose_at), so a capture between
@@ -13,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
-import struct
 import time
 
 from netem.proxy import Address
@@ -22,16 +23,10 @@ from services.base import Service, add_service_options, address, bind_udp, serve
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.model.kinematics import Pose, step_pose
-from wiremote.wire.codec import Codec
+from wiremote.wire.codec import Codec, ProtocolError, TruthPose
 
-# magic, world time (ns, robot host monotonic), x, y, θ, actual left/right speed (mm/s)
-TRUTH = struct.Struct("<4sq5d")
-TRUTH_MAGIC = b"WRT1"
 RETRY_NO_TRUTH_NS = 10_000_000  # without a pose yet, look again in 10 ms
-
-
-def pack_truth(t_ns: int, pose: Pose, left_mm_s: float, right_mm_s: float) -> bytes:
-    return TRUTH.pack(TRUTH_MAGIC, t_ns, *pose, left_mm_s, right_mm_s)
+TRUTH_STREAMS = frozenset({"truth"})
 
 
 class _TruthProtocol(asyncio.DatagramProtocol):
@@ -40,7 +35,7 @@ class _TruthProtocol(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:
         try:
-            self.service.on_truth(data)
+            self.service.on_truth(data, addr)
         except Exception as e:
             self.service.count_internal(e)
 
@@ -72,19 +67,25 @@ class CameraService(Service):
         self._truth_transport.close()
         await super().stop()
 
-    def on_truth(self, data: bytes) -> None:
+    def on_truth(self, data: bytes, addr=None) -> None:
+        """One datagram on the truth port: checked by the codec, then kept if it is the newest."""
         arrival = time.monotonic_ns()
-        if len(data) != TRUTH.size:
-            self.reject(self.clock.local_of(arrival), "malformed", f"truth: {len(data)} bytes")
+        local = self.clock.local_of(arrival)
+        try:
+            with self.lock:
+                sender, message = self.codec.decode(data, local, TRUTH_STREAMS)
+        except ProtocolError as e:
+            source = f"{addr[0]}:{addr[1]} " if addr else ""
+            self.reject(local, e.reason, f"truth: {source}{e.detail}")
             return
-        magic, t_ns, x, y, theta, left, right = TRUTH.unpack(data)
-        values = (x, y, theta, left, right)
-        if magic != TRUTH_MAGIC or not all(math.isfinite(v) and abs(v) < 1e12 for v in values):
-            self.reject(self.clock.local_of(arrival), "malformed", "truth: bad values")
+        if sender != "robot" or type(message) is not TruthPose:
+            self.reject(local, "malformed", f"truth: from {sender}")
             return
-        if self._truth is not None and t_ns <= self._truth[0]:
-            return  # reordered or repeated: keep the newest
-        self._truth = (t_ns, arrival, Pose(x, y, theta), left, right)
+        if self._truth is not None and message.sent_ns <= self._truth[0]:
+            self.counts["truth_reordered"] += 1  # authentic but older than the newest: keep the newest
+            return
+        m = message
+        self._truth = (m.sent_ns, arrival, Pose(m.x_mm, m.y_mm, m.theta_rad), m.left_mm_s, m.right_mm_s)
 
     def pose_now(self, now_true_ns: int) -> Pose | None:
         if self._truth is None:
@@ -128,7 +129,7 @@ def register(subparsers, add_run_options) -> None:
         type=address,
         default=Address("127.0.0.1", 0),
         metavar="H:P",
-        help="where to receive the robot's true pose (default 127.0.0.1:0)",
+        help="where to receive the robot's true pose, authenticated with the run's key (default 127.0.0.1:0)",
     )
     p.set_defaults(func=main)
 

@@ -32,14 +32,23 @@ import threading
 import time
 from collections import deque
 
+from netem.cli import bounded_int
 from netem.proxy import Address
 from netem.scheduler import lower_timer_slack
-from services.base import Service, add_service_options, address, is_ip, resolve_udp, serve_main
-from services.camera import pack_truth
+from services.base import (
+    MAX_SPIN_US,
+    Service,
+    add_service_options,
+    address,
+    is_ip,
+    resolve_udp,
+    serve_main,
+)
 from wiremote.config import build
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
+from wiremote.wire.codec import TruthPose
 
 MIN_WAKE_EARLY_NS = 50_000
 WAKE_MARGIN_NS = 20_000
@@ -58,6 +67,7 @@ class RobotService(Service):
         self._thread = threading.Thread(target=self._tick_loop, name="robot-ticks", daemon=True)
         self._oversleep_ns: deque[int] = deque([MIN_WAKE_EARLY_NS], maxlen=64)
         self.truth_sock: socket.socket | None = None
+        self._truth_seq = 0
 
     async def start(self) -> None:
         await super().start()
@@ -129,8 +139,11 @@ class RobotService(Service):
             row = (now_true, local, *pose, *world.commanded, *world.actual, lateness)
             self.logs.write("ground_truth", layout.REALTIME_TRUTH_COLUMNS, row, layout.GROUND_TRUTH)
             if self.truth_addr is not None and self.truth_sock is not None:
+                # Signed like every stream, stamped with the world's (host monotonic) time.
+                truth = TruthPose(self._truth_seq, now_true, *pose, *world.actual)
+                self._truth_seq += 1
                 with contextlib.suppress(OSError):
-                    self.truth_sock.sendto(pack_truth(now_true, pose, *world.actual), self.truth_addr)
+                    self.truth_sock.sendto(self.codec.encode(truth), self.truth_addr)
 
 
 def register(subparsers, add_run_options) -> None:
@@ -148,11 +161,11 @@ def register(subparsers, add_run_options) -> None:
         type=address,
         default=None,
         metavar="H:P",
-        help="the camera service's truth address (physics channel, not impaired)",
+        help="the camera service's truth address (physics channel, not impaired, authenticated)",
     )
     p.add_argument(
         "--spin-us",
-        type=int,
+        type=bounded_int(0, MAX_SPIN_US),
         default=300,
         metavar="US",
         help="the most each tick may busy-wait for precision (default 300)",
@@ -174,7 +187,7 @@ def main(args: argparse.Namespace, config: Config) -> int:
             logs,
             world=world,
             truth=args.truth,
-            spin_ns=max(0, args.spin_us) * 1000,
+            spin_ns=args.spin_us * 1000,
         )
 
     return serve_main("robot", args, config, make)

@@ -10,6 +10,12 @@ process group and with a parent-death signal, so none outlives `run` (even if
 one is given. Each node writes its logs into the run directory; at the end the
 metrics are computed from those logs alone (what `wiremote report` would read).
 
+A run that fails says so: a process that dies or is killed before the end stops the
+run, is named with its signal or exit status on one stderr line, and `result.json`
+carries a `failure` field (node, signal or status, when) and the measured duration;
+the exit status is 1. The run directory is held with a lock file (`.run.lock`, flock)
+for the life of the run, and one that holds a finished run is refused without --force.
+
 Because all processes share this host's monotonic clock, and `run` knows the
 clock offset and drift it injected into each, the logs give each datagram's true
 one-way delay; the sender's period + delay uses the controller's own
@@ -18,8 +24,11 @@ clock-synchronised estimate, as a deployment on separate hosts would.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import ctypes
+import errno
+import fcntl
 import json
 import os
 import secrets
@@ -37,17 +46,117 @@ from wiremote.config.schema import Config
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs import layout
 from wiremote.runs.mcap_log import write_mcap
-from wiremote.runs.reader import read_run
+from wiremote.runs.reader import RunDirectoryError, read_run
 from wiremote.runs.writer import write_facts, write_result
 from wiremote.topology import ENDPOINTS, LINK_OF, NODES, PROXY_OF, REVERSE_OF, WIRELESS_LINK, proxy_seed
 
 READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+RUN_LOCK = ".run.lock"
+# Space set aside at start for run.json and result.json, released when the run is summarised:
+# a run stopped by a full disk still records why.
+RESULT_RESERVE = ".result.reserve"
+RESULT_RESERVE_BYTES = 256 * 1024
+# What a finished (or started) run leaves in its directory; --force removes these before a new run.
+RUN_FILE_PATTERNS = ("*.csv", "*.json", "*.log", "*.toml", "*.token", "*.tmp", "*.mcap", "*.prom")
 
 
 class RunError(RuntimeError):
     pass
+
+
+def add_force_option(parser: argparse.ArgumentParser) -> None:
+    """--force for the commands that write a real-time run directory (run, soak)."""
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="replace the run already in --out (its logs and results are deleted first); without it a "
+        "directory holding a run is refused. A directory in use by a running run is always refused",
+    )
+
+
+def describe_exit(returncode: int) -> dict:
+    """A process's end as the failure field gives it: the signal's name or the exit status."""
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        return {"signal": name, "status": None, "how": f"killed by {name}"}
+    return {"signal": None, "status": returncode, "how": f"exited with status {returncode}"}
+
+
+def last_line(path: Path) -> str:
+    """The last non-empty line of a log (bounded read), or ''."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 4096))
+            lines = f.read().decode(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return lines[-1].strip()[:300] if lines else ""
+
+
+def space_left(directory: Path) -> str:
+    """'' , or what a node that left no word (its stderr is on the same disk) most likely met."""
+    try:
+        fs = os.statvfs(directory)
+    except OSError:
+        return ""
+    if fs.f_bavail * fs.f_frsize < 64 * 1024:
+        return f"[Errno {errno.ENOSPC}] {os.strerror(errno.ENOSPC)}: {directory}"
+    return ""
+
+
+def holds_run(directory: Path) -> bool:
+    """Whether `directory` already holds a run (its config or facts)."""
+    return (directory / layout.RUN_FACTS).exists() or (directory / layout.CONFIG).exists()
+
+
+def clear_run(directory: Path) -> None:
+    """Remove what an earlier run left in `directory` (--force): its logs, facts, incarnations."""
+    for pattern in RUN_FILE_PATTERNS:
+        for path in directory.glob(pattern):
+            if path.is_file():
+                path.unlink()
+    incarnations = directory / layout.INCARNATIONS
+    if incarnations.is_dir():
+        import shutil
+
+        shutil.rmtree(incarnations)
+
+
+def claim_directory(directory: Path, force: bool, command: str) -> tuple[int | None, str | None]:
+    """Lock `directory` for a run (creating it): (lock fd, None), or (None, one-line refusal).
+
+    Refused if another run holds it, or if it holds a finished run and not `force`."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd = os.open(directory / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        return None, f"wiremote {command}: cannot use {directory}: {e.strerror or e}"
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None, f"wiremote {command}: {directory} is in use by another run"
+    if holds_run(directory):
+        if not force:
+            os.close(fd)
+            return None, (
+                f"wiremote {command}: {directory} holds a finished run; "
+                "give another --out, or --force to replace it"
+            )
+        try:
+            clear_run(directory)
+        except OSError as e:
+            os.close(fd)
+            return None, f"wiremote {command}: cannot clear {directory}: {e.strerror or e}"
+    return fd, None
 
 
 def free_ports(count: int) -> list[int]:
@@ -107,6 +216,7 @@ class System:
         self.go_ns: int | None = None
         self.end_ns: int | None = None
         self.ports: dict[str, int] = {}
+        self.failure: dict | None = None  # the first process that ended before stop()
 
     def _spawn(self, name: str, argv: list[str]) -> None:
         env = dict(os.environ, WIREMOTE_KEY=self.key, PYTHONUNBUFFERED="1")
@@ -127,6 +237,7 @@ class System:
 
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / RESULT_RESERVE).write_bytes(b"\0" * RESULT_RESERVE_BYTES)
         config_file = self.out / layout.CONFIG
         config_file.write_text(tomli_w.dumps(self.config.as_tree()))
         fd = os.open(self.control_token_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -180,6 +291,29 @@ class System:
             **facts,
         )  # fmt: skip
 
+    def check_failure(self, expected: tuple[str, ...] = ()) -> dict | None:
+        """The first process (not in `expected`) that has ended while the run goes on, as the
+        `failure` field: node, signal or status, when (s after go), its last stderr line."""
+        if self.failure is None:
+            for name, proc in self.procs.items():
+                if name not in expected and proc.poll() is not None:
+                    now = time.monotonic_ns()
+                    self.end_ns = now  # the run ends here, whatever was configured
+                    at_s = 0.0 if self.go_ns is None else (now - self.go_ns) * 1e-9
+                    reason = last_line(self.out / f"{name}.stderr.log") or space_left(self.out)
+                    self.failure = {"node": name, **describe_exit(proc.returncode), "at_s": round(at_s, 3)}
+                    if reason:
+                        self.failure["stderr"] = reason
+                    break
+        return self.failure
+
+    def failure_line(self, command: str) -> str:
+        """The one stderr line that says the run failed."""
+        f = self.failure or {}
+        why = f": {f['stderr']}" if f.get("stderr") else ""
+        when = f"after {f.get('at_s', 0):.2f} s"
+        return f"wiremote {command}: {f.get('node')} {f.get('how')} {when}{why}; see {self.out}"
+
     def pids(self) -> dict[str, int]:
         return {name: proc.pid for name, proc in self.procs.items()}
 
@@ -191,8 +325,8 @@ class System:
                 if "ready" in (self.out / f"{name}.stdout.log").read_text(errors="replace"):
                     waiting.discard(name)
                 elif self.procs[name].poll() is not None:
-                    err = (self.out / f"{name}.stderr.log").read_text(errors="replace").strip()
-                    raise RunError(f"{name} exited with {self.procs[name].returncode}: {err[-500:]}")
+                    err = last_line(self.out / f"{name}.stderr.log")
+                    raise RunError(f"{name} {describe_exit(self.procs[name].returncode)['how']}: {err}")
             if time.monotonic() > deadline:
                 raise RunError(f"not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(waiting))}")
             time.sleep(0.05)
@@ -245,30 +379,98 @@ def realtime_summary(
     return summarise(data)
 
 
+def failed_summary(config: Config, out: Path, go_ns: int | None, end_ns: int | None, error: str) -> dict:
+    """What result.json says of a run whose logs cannot be summarised: why, and how long it ran."""
+    measured_s = None if go_ns is None or end_ns is None else round((end_ns - go_ns) * 1e-9, 3)
+    return {
+        "mode": "realtime",
+        "seed": config["seed"],
+        "duration_s": config["duration_s"],
+        "measured_s": measured_s,
+        "run_dir": str(out),
+        "error": error,
+    }
+
+
+def finish(
+    system: System, config: Config, wall_s: float, command: str, **facts
+) -> tuple[dict | None, str | None]:
+    """Summarise a stopped run into result.json (with its failure, if any, and measured duration).
+
+    (summary, None), or (summary or None, one-line error) when the logs or the directory fail."""
+    out = system.out
+    with contextlib.suppress(OSError):  # the processes have stopped: their space is the summary's now
+        (out / RESULT_RESERVE).unlink()
+    if system.go_ns is not None and system.end_ns is not None:
+        facts["measured_s"] = round((system.end_ns - system.go_ns) * 1e-9, 3)
+    if system.failure is not None:
+        facts["failure"] = system.failure
+    try:
+        summary = realtime_summary(config, out, system.go_ns, system.end_ns, wall_s, **facts)
+    except (OSError, ValueError, KeyError, IndexError, RunDirectoryError) as e:
+        summary = failed_summary(config, out, system.go_ns, system.end_ns, str(e)) | {
+            k: v for k, v in facts.items() if k in ("failure", "interrupted")
+        }
+        if system.failure is None:  # a run that looked fine but left unreadable logs
+            error = f"wiremote {command}: cannot summarise {out}: {e}"
+            try:
+                write_result(out, summary)
+            except OSError as w:
+                error = f"wiremote {command}: cannot write {out / layout.RESULT}: {w.strerror or w}"
+            return summary, error
+    try:
+        write_result(out, summary)
+    except OSError as e:
+        return summary, f"wiremote {command}: cannot write {out / layout.RESULT}: {e.strerror or e}"
+    return summary, None
+
+
 def run(
-    config: Config, out: str | None, as_json: bool, metrics_base_port: int | None = None, foxglove=None
+    config: Config,
+    out: str | None,
+    as_json: bool,
+    metrics_base_port: int | None = None,
+    foxglove=None,
+    force: bool = False,
 ) -> int:
     """The `wiremote run` command: start, wait --duration (or a signal), stop, report; with
-    `foxglove` (an Address), the live view served there while the run goes (services.live)."""
+    `foxglove` (an Address), the live view served there while the run goes (services.live).
+
+    Exit status: 0, 1 if a process failed or the run directory could not be written, 2 if
+    the directory is refused, 130 after Ctrl-C."""
     from wiremote.analysis.summary import format_table
 
     directory = Path(out) if out else default_out_dir(config)
-    feed = None
-    if foxglove is not None:
-        from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
-
-        try:
-            view = LiveView(config, foxglove)
-        except LiveViewUnavailable as e:
-            print(f"wiremote run: {e}", file=sys.stderr)
-            return 2
-        where = f"ws://{foxglove.host}:{view.port}"
-        print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
-        feed = DirectoryFeed(view, directory)
     key = os.environ.get("WIREMOTE_KEY")
     key_file = os.environ.get("WIREMOTE_KEY_FILE")
     if key_file:
         key = Path(key_file).read_text().strip()
+    lock_fd, refusal = claim_directory(directory, force, "run")
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        feed = None
+        if foxglove is not None:
+            from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
+
+            try:
+                view = LiveView(config, foxglove)
+            except LiveViewUnavailable as e:
+                print(f"wiremote run: {e}", file=sys.stderr)
+                return EXIT_USAGE
+            where = f"ws://{foxglove.host}:{view.port}"
+            print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
+            feed = DirectoryFeed(view, directory)
+        return _run(config, directory, key, as_json, format_table, metrics_base_port, feed)
+    finally:
+        if lock_fd is not None:
+            os.close(lock_fd)
+
+
+def _run(
+    config: Config, directory: Path, key: str | None, as_json: bool, format_table, metrics_base_port, feed
+) -> int:
     system = System(config, directory, key, metrics_base_port=metrics_base_port)
     wall_start = time.perf_counter()
     interrupted = []
@@ -282,14 +484,15 @@ def run(
             system.start()
         except RunError as e:
             print(f"wiremote run: {e}", file=sys.stderr)
-            return 1
+            return EXIT_FAILED
+        except OSError as e:
+            print(f"wiremote run: cannot start in {directory}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_FAILED
         for name, url in system.metrics.items():  # stderr: --json keeps stdout to one object
             print(f"metrics {name:<26} {url}", file=sys.stderr)
         end = time.monotonic() + config["duration_s"]
         while not interrupted and time.monotonic() < end:
-            failed = [n for n, p in system.procs.items() if p.poll() is not None]
-            if failed:
-                print(f"wiremote run: {', '.join(failed)} exited early; see {directory}", file=sys.stderr)
+            if system.check_failure() is not None:
                 break
             if feed is not None:
                 feed.poll()
@@ -301,16 +504,37 @@ def run(
             feed.view.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
+    if system.failure is None:
+        # A service that could not write its logs stops itself with status 1 (maybe only at stop).
+        bad = {
+            n: system.procs[n].returncode
+            for n in NODES
+            if system.procs[n].returncode not in (0, -signal.SIGTERM)
+        }
+        if bad:
+            name = next(iter(bad))
+            system.failure = {"node": name, **describe_exit(bad[name]),
+                              "at_s": round((system.end_ns - system.go_ns) * 1e-9, 3)}  # fmt: skip
+            if reason := last_line(directory / f"{name}.stderr.log") or space_left(directory):
+                system.failure["stderr"] = reason
     facts = {"interrupted": True} if interrupted else {}
-    # start() returned, so it set go_ns; stop() set end_ns.
-    assert system.go_ns is not None and system.end_ns is not None
-    summary = realtime_summary(
-        config, directory, system.go_ns, system.end_ns, time.perf_counter() - wall_start, **facts
-    )
-    write_result(directory, summary)
+    summary, error = finish(system, config, time.perf_counter() - wall_start, "run", **facts)
+    if system.failure is not None:  # one line: who failed, how, when, and what else went wrong
+        also = "" if error is None else f" ({error.removeprefix('wiremote run: ')})"
+        print(system.failure_line("run") + also, file=sys.stderr)
+        if error is not None:
+            return EXIT_FAILED
+    elif error is not None:
+        print(error, file=sys.stderr)
+        return EXIT_FAILED
+    assert summary is not None
     if as_json:
         print(json.dumps(summary))
-    else:
+    elif "deviation_mm" in summary:
         print(format_table(summary))
         print(f"run directory      {directory}")
+    else:
+        print(f"run directory      {directory} ({summary.get('error')})")
+    if system.failure is not None:
+        return EXIT_FAILED
     return 130 if interrupted and interrupted[0] == signal.SIGINT else 0

@@ -34,6 +34,10 @@ fault (the first phase, before any fault, is the baseline). Per phase the report
   dropped in the same phase (the difference is what a dead receiver or a stale bound took);
 - the resident memory (VmRSS, /proc) of every process, sampled every second.
 
+A process that ends outside the schedule (a crash, an unplanned kill, a node that could not
+write its logs) stops the soak: it is named on one stderr line, `result.json` and `soak.json`
+carry a `failure` field and the measured duration, and the exit status is 1.
+
 A restarted node writes its logs afresh; the files of each earlier incarnation are moved
 to `incarnations/<node>.<n>/` first, and all incarnations are read for the report.
 """
@@ -55,15 +59,23 @@ from pathlib import Path
 import numpy as np
 
 from netem.traces import one_line
-from services.run import System, default_out_dir, free_ports
+from services.run import (
+    EXIT_FAILED,
+    EXIT_USAGE,
+    System,
+    add_force_option,
+    claim_directory,
+    default_out_dir,
+    finish,
+    free_ports,
+)
 from wiremote.analysis import metrics as m
-from wiremote.analysis.summary import deviation_of, summarise
+from wiremote.analysis.summary import deviation_of
 from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
-from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import RunData, read_run
-from wiremote.runs.writer import json_text, write_facts, write_result
+from wiremote.runs.writer import json_text
 from wiremote.topology import NODES, PROXY_OF, REVERSE_OF
 
 RECOVERY_HOLD_S = 1.0
@@ -268,8 +280,11 @@ class SoakSystem(System):
         self._spawn(name, self.argv[name])
 
 
-def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
-    """Run the schedule; return the report (also written to out/soak.json)."""
+def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_line=None) -> dict:
+    """Run the schedule; return the report (also written to out/soak.json).
+
+    A process that ends outside the schedule stops the soak: the report then has `failure`
+    (said through `progress_line`, one line) and `measured_s`; `error` if the directory failed."""
     duration = config["duration_s"]
     ports = dict(zip(PROXY_OF, free_ports(len(PROXY_OF)), strict=True))
     extra = {PROXY_OF[link]: ["--control", f"127.0.0.1:{port}"] for link, port in ports.items()}
@@ -326,21 +341,36 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None) -> dict:
                     rss = rss_mb(proc.pid) if proc.poll() is None else None
                     if rss is not None:
                         memory.setdefault(name, []).append((round(t, 2), round(rss, 2)))
-            for name, proc in system.procs.items():
-                killed = any(f.kind == "kill" and f.node == name for f in active)
-                if proc.poll() is not None and not killed and name not in unexpected:
-                    unexpected.append(name)
+            killed = tuple(f.node for f in active if f.kind == "kill")
+            if system.check_failure(expected=killed) is not None:
+                unexpected.append(system.failure["node"])
+                if progress_line:
+                    progress_line(system.failure_line("soak"))
+                break
             time.sleep(TICK_S)
-        boundaries.append((duration, proxy_stats()))
-    write_facts(out, end_ns=system.end_ns, wall_s=time.perf_counter() - wall0)
+        if system.failure is None:
+            boundaries.append((duration, proxy_stats()))
+    wall_s = time.perf_counter() - wall0
+    summary, error = finish(system, config, wall_s, "soak")
+    if error is not None or system.failure is not None and "deviation_mm" not in (summary or {}):
+        # Nothing to analyse per phase: the failure (or the error) and the measured duration.
+        report = {"failure": system.failure, "error": error, "run_dir": str(out), "all_recovered": False}
+        report["measured_s"] = (summary or {}).get("measured_s")
+        with contextlib.suppress(OSError):
+            (out / layout.SOAK_REPORT).write_text(json_text(report, indent=2) + "\n")
+        return report
     run = read_run(out, config)
-    write_mcap(run, out / layout.MCAP)
-    run.summary, run.summary_source = summarise(run), "recomputed"
-    write_result(out, run.summary)
+    run.summary, run.summary_source = summary, "recomputed"
     report = analyse(run, schedule, boundaries, memory)
     report.update(wall_s=run.wall_s, log=log, unexpected_exits=unexpected, run_dir=str(out))
     report["all_recovered"] = all(p["recovered"] for p in report["phases"] if p["fault"]) and not unexpected
-    (out / layout.SOAK_REPORT).write_text(json_text(report, indent=2) + "\n")
+    if system.failure is not None:
+        report["failure"] = system.failure
+        report["measured_s"] = summary.get("measured_s") if summary else None
+    try:
+        (out / layout.SOAK_REPORT).write_text(json_text(report, indent=2) + "\n")
+    except OSError as e:
+        report["error"] = f"wiremote soak: cannot write {out / layout.SOAK_REPORT}: {e.strerror or e}"
     return report
 
 
@@ -490,6 +520,7 @@ def register(subparsers, add_run_options) -> None:
         "every process's memory. Exit status 1 if a fault was not recovered from.",
     )
     add_run_options(p)
+    add_force_option(p)
     p.add_argument(
         "--schedule",
         metavar="FILE.toml",
@@ -511,10 +542,23 @@ def main(args: argparse.Namespace, config: Config) -> int:
         else default_out_dir(config).with_name(default_out_dir(config).name + "-soak")
     )
     progress = None if args.json else (lambda line: print(line, flush=True))
-    report = soak(config, schedule, out, progress)
+    lock_fd, refusal = claim_directory(out, getattr(args, "force", False), "soak")
+    if refusal is not None:
+        print(refusal, file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        report = soak(config, schedule, out, progress, lambda line: print(line, file=sys.stderr, flush=True))
+    except OSError as e:  # the run directory could not be written as the soak started
+        print(f"wiremote soak: {out}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        if lock_fd is not None:
+            os.close(lock_fd)
+    if report.get("error"):
+        print(report["error"], file=sys.stderr)
     if args.json:
         print(json_text(report))
-    else:
+    elif "phases" in report:
         print(format_report(report))
         print(f"run directory      {out}")
-    return 0 if report["all_recovered"] else 1
+    return 0 if report["all_recovered"] and not report.get("error") else EXIT_FAILED

@@ -73,12 +73,14 @@ def test_minimal_robot_checks_agree_with_the_vectors():
         else:
             assert checked == "malformed", v["name"]  # not for a cut-5 robot
     refused = {}
-    for v in vectors["rejected"]:
+    to_robot = [v for v in vectors["rejected"] if v["receiver"] == "robot"]  # truth_ahead: the camera's
+    assert len(to_robot) == len(vectors["rejected"]) - 1
+    for v in to_robot:
         robot = module.Robot(key, args)
         for data in v.get("after_hex", ()):
             assert not isinstance(robot.check(bytes.fromhex(data)), str)
         refused[v["name"]] = robot.check(bytes.fromhex(v["datagram_hex"]))
-    assert refused == {v["name"]: v["reason"] for v in vectors["rejected"] if "receiver_clock" not in v} | {
+    assert refused == {v["name"]: v["reason"] for v in to_robot if "receiver_clock" not in v} | {
         "stale_age": ("wheel_command", 12, 2_050_000_000, [250.5, 271.0])
     }
 

@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from services.base import REJECT_LOG_PER_S
 from wiremote.analysis.summary import sim_summary
 from wiremote.config.resolution import resolve
 from wiremote.nodes.clock import ClockSpec
@@ -283,6 +284,9 @@ def test_forged_replayed_stale_and_floods_are_counted_and_service_survives(tmp_p
     counted = stats["accepted"] + sum(rejected.values())
     assert counted >= 0.95 * (len(flood) + 6)  # the kernel may drop a few under the flood
     assert rejected["malformed"] >= 0.9 * 10_000  # the signed random objects
-    # The Rejected log has one whole row per rejection (the node's own, e.g. "unexpected", besides).
+    # The Rejected log has one whole row per rejection up to its rate limit and cap (the node's own
+    # reasons, e.g. "unexpected", besides); the rest are counted in the stats, none lost.
     rows = [r for r in read_table(tmp_path / f"{name}.Rejected.csv").dicts() if r["reason"] in p.REASONS]
-    assert len(rows) == sum(rejected.values())
+    unlogged = sum(stats["rejected_unlogged"].get(r, 0) for r in p.REASONS)
+    assert len(rows) + unlogged == sum(rejected.values())
+    assert len(rows) <= REJECT_LOG_PER_S * 40 and unlogged > 10_000

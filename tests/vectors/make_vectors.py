@@ -80,6 +80,8 @@ VALID = [
     ("sync_request", "controller", "robot", SyncRequest(3, -7_950_000_000)),
     ("sync_reply", "robot", "controller", SyncReply(2, 3_100_000_500, 3, -7_950_000_000, 3_100_000_500)),
     ("sync_request_robot", "robot", "controller", SyncRequest(0, 3_000_000_000)),
+    # The truth channel (simulation only): sent_ns is the robot host's monotonic clock.
+    ("truth", "robot", "camera", p.TruthPose(4_000, 40_010_000_000, 812.5, -3.25, 0.0625, 249.0, 251.5)),
 ]  # fmt: skip
 
 
@@ -127,6 +129,9 @@ def rejected_vectors() -> list[dict]:
     flipped_body = bytearray(command)
     flipped_body[20] ^= 0x01
     wc = ["wheel_command", "controller"]
+    rbt = p.Codec("robot", KEY, EPOCH["robot"])
+    truth_now = rbt.encode(p.TruthPose(4_000, 40_010_000_000, 812.5, -3.25, 0.0625, 249.0, 251.5))
+    truth_lead_ns = p.LEAD_NS["truth"]
     lifespan_ns = p.LIFESPAN_NS["wheel_command"]
     out = [
         dict(name="bad_mac_tag", expect="auth", datagram=bytes(flipped_tag),
@@ -187,6 +192,10 @@ def rejected_vectors() -> list[dict]:
              datagram=sign(envelope("robot", "status", EPOCH["robot"], 5, 3_000_000_000,
                                     [[], list(range(p.MAX_ECHOES + 1)), [7] * (p.MAX_ECHOES + 1)])),
              description=f"{p.MAX_ECHOES + 1} echoes in a status"),
+        dict(name="truth_ahead", expect="stale", receiver="camera", after=[truth_now],
+             datagram=rbt.encode(p.TruthPose(4_001, 40_010_000_000 + truth_lead_ns + 1, *[0.0] * 5)),
+             description="a truth datagram whose sent_ns leads the receiver's estimate of the robot "
+                         "host's clock (the largest sent_ns − now accepted) by more than 100 ms"),
         dict(name="trailing_bytes", expect="malformed",
              datagram=sign(envelope(*wc, EPOCH["controller"], 12, 2_050_000_000, [250.5, 271.0]) + b"\xc0"),
              description="a byte after the envelope, inside the signed body"),
@@ -242,7 +251,8 @@ def build() -> dict:
         reason = run_rejected(v)
         if reason != v["expect"]:
             raise SystemExit(f"{v['name']}: the codec says {reason}, expected {v['expect']}")
-        entry = {"name": v["name"], "description": v["description"], "receiver": "robot", "reason": reason}
+        entry = {"name": v["name"], "description": v["description"], "receiver": v.get("receiver", "robot"),
+                 "reason": reason}  # fmt: skip
         if "after" in v:
             entry["after_hex"] = [d.hex() for d in v["after"]]
         if "receiver_clock" in v:

@@ -78,6 +78,7 @@ EXAMPLES = [
     ("controller", SyncRequest(40, T)),
     ("robot", SyncReply(3, T, 2, T - 1, T + 5)),
     ("camera", SyncReply(1, -1, -1, 2**32, -(2**31))),
+    ("robot", p.TruthPose(12_345, T, 812.5, -3.25, 0.0625, 249.0, 251.5)),
 ]
 
 

@@ -39,6 +39,7 @@ PAYLOAD = {
     "status": ["applied", "echo_seqs", "echo_received_ns"],
     "sync_request": [],
     "sync_reply": ["request_seq", "request_sent_ns", "request_received_ns"],
+    "truth": [*POSE, "left_mm_s", "right_mm_s"],
 }
 INT_FIELDS = {"capture_ns", "obs_seq", "act_ns", "request_seq", "request_sent_ns", "request_received_ns"}
 APPLIED = ["source_seq", "applied_ns", "left_mm_s", "right_mm_s"]
@@ -151,4 +152,4 @@ def test_independent_decoder_agrees_on_what_the_mac_and_size_refuse(name):
     if name == "wrong_version":
         assert msgspec.msgpack.decode(data[:-32])[0] == 2
     if v["reason"] in ("replay", "stale"):  # well-formed: only the receiver's history refuses them
-        assert independent_decode(data, KEY)["stream"] == "wheel_command"
+        assert independent_decode(data, KEY)["stream"] in ("wheel_command", "truth")

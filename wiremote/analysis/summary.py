@@ -16,7 +16,7 @@ from wiremote.config import build
 from wiremote.nodes import events as ev
 from wiremote.nodes.messages import RobotStatus
 from wiremote.nodes.pipeline import Placement
-from wiremote.runs.reader import RunData, from_sim
+from wiremote.runs.reader import RunData, from_sim, unlogged_rejections
 from wiremote.runs.writer import finite
 from wiremote.sim.simulator import SimResult
 from wiremote.topology import NODES, REVERSE_OF, WIRELESS_LINK
@@ -107,11 +107,14 @@ def summarise(run: RunData) -> dict:
         "sender": sender,
         "streams": streams,
         "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
-        "rejected": m.rejected_summary({node: run.events(node, ev.Rejected) for node in NODES}),
+        "rejected": m.rejected_summary(
+            {node: run.events(node, ev.Rejected) for node in NODES},
+            unlogged_rejections(run.directory) if run.mode != "sim" and run.directory is not None else None,
+        ),
     }
     if run.mode != "sim" and run.directory is not None:
         summary["run_dir"] = str(run.directory)
-    for fact in ("measured_s", "interrupted"):
+    for fact in ("measured_s", "interrupted", "failure"):
         if run.facts.get(fact) is not None:
             summary[fact] = run.facts[fact]
     return finite(summary)  # an overflowed figure is null, so every printer writes valid JSON
@@ -172,6 +175,9 @@ def format_table(summary: dict) -> str:
     lines.append(f"rejected           {rejected or 'none'}")
     if (summary.get("progress") or {}).get("flagged"):
         lines.append(FLAG_LEGEND)
+    if summary.get("failure"):
+        fail = summary["failure"]
+        lines.append(f"FAILED             {fail['node']} {fail['how']} after {fail['at_s']:.2f} s")
     return "\n".join(lines)
 
 

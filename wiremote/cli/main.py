@@ -98,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         except KeyMissing as e:
             print(f"wiremote run: {e}", file=sys.stderr)
             return EXIT_USAGE
-    return run(config, args.out, args.json, metrics_base_port, foxglove=args.foxglove)
+    return run(config, args.out, args.json, metrics_base_port, foxglove=args.foxglove, force=args.force)
 
 
 def _is_utf8(data: bytes) -> bool:
@@ -121,6 +121,7 @@ def _with_config(main):
 def _register_services(subparsers) -> None:
     from services import camera, controller, robot, soak, stack
     from services.live import add_foxglove_option
+    from services.run import add_force_option
 
     run = subparsers.add_parser(
         "run",
@@ -142,6 +143,7 @@ def _register_services(subparsers) -> None:
         "Each URL is printed on stderr and recorded in run.json",
     )
     add_foxglove_option(run)
+    add_force_option(run)
     run.set_defaults(func=cmd_run)
     for module in (camera, controller, robot, stack, soak):
         module.register(subparsers, add_run_options)

@@ -370,6 +370,26 @@ def read_facts(directory: Path) -> dict:
     return {} if facts is None else facts
 
 
+def unlogged_rejections(directory: Path) -> dict[str, int]:
+    """Rejections the services counted but did not write to Rejected.csv (its rate limit and cap),
+    by reason, from every `<node>.stats.json` (earlier incarnations' too); unreadable ones count none."""
+    total: dict[str, int] = {}
+    directory = Path(directory)
+    paths = [directory / layout.stats_file(n) for n in NODES]
+    paths += sorted((directory / layout.INCARNATIONS).glob("*/*.stats.json"))
+    for path in paths:
+        try:
+            stats = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            continue
+        unlogged = stats.get("rejected_unlogged") if isinstance(stats, dict) else None
+        if isinstance(unlogged, dict):
+            for reason, count in unlogged.items():
+                if isinstance(reason, str) and type(count) is int and count > 0:
+                    total[reason] = total.get(reason, 0) + count
+    return total
+
+
 def node_table(directory: Path, node: str, table: str, columns: tuple[str, ...] = ()) -> Table:
     """A node's table across all its incarnations (a restarted service's earlier files), oldest first."""
     dirs = sorted((directory / layout.INCARNATIONS).glob(f"{node}.*"), key=lambda p: _incarnation_number(p))

@@ -1,12 +1,15 @@
 """Run directories: resolved config, per-node event logs and ground truth, as CSV.
 
 CSV so a researcher opens them without our code. Rows are written whole: a
-writer flushes only complete lines, so a killed process leaves every completed
-record readable (at worst the last buffered rows are missing, never half a row).
+writer flushes only complete lines, each flush in one os.write, so a killed process
+leaves every completed record readable (at worst the last buffered rows are missing,
+never half a row). A write that fails or falls short (a full disk) is cut back to the
+last whole line and the log stops: it raises LogWriteError once, then drops rows.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -52,33 +55,61 @@ def json_text(value: Any, indent: int | None = None) -> str:
     return json.dumps(finite(value), indent=indent, allow_nan=False)
 
 
+class LogWriteError(OSError):
+    """A log could not be written (full disk, I/O error): it was cut back to whole lines and stopped."""
+
+
 class CsvLog:
-    """Append-only CSV with whole-line writes (os.write of complete lines)."""
+    """Append-only CSV with whole-line writes: each flush is one os.write of complete lines.
+
+    On a failed or short write the file is truncated back to its last whole line, the log
+    stops (`failed` holds the reason; later rows are dropped) and LogWriteError is raised once.
+    """
 
     def __init__(self, path: str | Path, columns: tuple[str, ...], flush_rows: int = 256):
         self.path = Path(path)
         self.columns = columns
         self.flush_rows = flush_rows
+        self.failed: str | None = None
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self._size = 0  # bytes of whole lines in the file
         self._pending: list[str] = [",".join(columns) + "\n"]
         self.flush()
 
     def write(self, row) -> None:
+        if self.failed is not None:
+            return
         self._pending.append(",".join(_cell(v) for v in row) + "\n")
         if len(self._pending) >= self.flush_rows:
             self.flush()
 
     def flush(self) -> None:
-        if self._pending:
-            data = "".join(self._pending).encode()
-            self._pending = []
-            while data:
-                written = os.write(self._fd, data)
-                data = data[written:]
+        if not self._pending or self.failed is not None:
+            return
+        data = "".join(self._pending).encode()
+        self._pending = []
+        try:
+            written = os.write(self._fd, data)
+        except OSError as e:
+            self._stop(e.strerror or str(e))
+        else:
+            if written == len(data):
+                self._size += written
+            else:  # what a full disk does: part of the data, then ENOSPC on the next write
+                self._stop(f"short write ({written} of {len(data)} bytes)")
+
+    def _stop(self, reason: str) -> None:
+        self.failed = reason
+        # A short write may have left part of a line: cut back to the whole ones.
+        with contextlib.suppress(OSError):
+            os.ftruncate(self._fd, self._size)
+        raise LogWriteError(f"{self.path}: {reason}; logging stopped")
 
     def close(self) -> None:
-        self.flush()
-        os.close(self._fd)
+        try:
+            self.flush()
+        finally:
+            os.close(self._fd)
 
     def __enter__(self):
         return self
@@ -115,14 +146,27 @@ def write_facts(directory: str | Path, fresh: bool = False, **facts) -> dict:
     recorded.update(facts)
     # Whole file at once, renamed into place: a kill leaves the old facts or the new, never half.
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json_text(recorded, indent=2) + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json_text(recorded, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     return recorded
 
 
 def write_result(directory: str | Path, summary: dict) -> None:
-    """The run's summary, the `--json` object, as result.json."""
-    (Path(directory) / layout.RESULT).write_text(json_text(summary, indent=2) + "\n")
+    """The run's summary, the `--json` object, as result.json (whole, renamed into place)."""
+    path = Path(directory) / layout.RESULT
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json_text(summary, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 def write_sim_run(out: str | Path, result: SimResult, summary: dict, mcap: bool = True) -> Path:

@@ -25,7 +25,7 @@ Decoding checks, in this order, and raises `ProtocolError` with one `reason`:
 3. msgpack structure, types, finite floats, ranges, lengths ("malformed");
 4. a 64-entry sliding window per (sender, stream), as in RFC 4303 §3.4.3 and
    DTLS (RFC 6347 §4.1.2.6): a seq seen before or older than the window ("replay");
-5. age ("stale"): older than its stream's lifespan (LIFESPAN_NS). Two checks,
+5. age ("stale"): outside its stream's time window (LIFESPAN_NS, LEAD_NS). Checks,
    both in the receiver's clock where possible:
    - against the newest message accepted on the same (sender, stream): a
      message sent more than the lifespan before it is stale. Needs no clock
@@ -33,7 +33,18 @@ Decoding checks, in this order, and raises `ProtocolError` with one `reason`:
    - where the receiver has a synchronised estimate of the sender's clock
      (`clocks`, a PeerClock per sender, typically the node's own), its age on
      arrival, now − to_local(sent_ns), must not exceed the lifespan. Clock-sync
-     streams skip this one: a wrong estimate must not block its own repair.
+     streams skip this one: a wrong estimate must not block its own repair; so
+     does `truth`, stamped with the robot host's monotonic clock, not its node's;
+   - on a stream with a lead bound (LEAD_NS: `truth`), a message must not lead the
+     receiver's estimate of the sender's clock by more than the bound: the estimate
+     is the largest sent_ns − now over the stream's accepted messages (the least
+     delayed arrival), so a timestamp far in the future cannot pin the newest and
+     make every later real one stale. The bound widens by half the time since
+     the stream's latest acceptance: a reference set by a delayed first arrival (a
+     backlog at start) repairs itself, a far-future timestamp never passes.
+
+`decode(..., streams=...)` refuses ("malformed") a stream the socket does not carry:
+the camera's truth port takes only `truth`, the network ports everything else.
 
 The window is updated only after every check has passed, so a forged or
 malformed datagram cannot move it. `--insecure` uses INSECURE_KEY, a published
@@ -47,14 +58,14 @@ import hashlib
 import hmac
 import math
 from collections import Counter
-from collections.abc import Callable, Mapping
-from typing import Any, Final, Protocol
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass
+from typing import Any, Final, Protocol, TypeAlias
 
 import msgpack
 
 from wiremote.nodes.messages import (
     AppliedCommand,
-    Message,
     ModelledPose,
     Observation,
     PoseEstimate,
@@ -66,6 +77,7 @@ from wiremote.nodes.messages import (
     TargetedPose,
     WheelCommand,
 )
+from wiremote.nodes.messages import Message as NodeMessage
 from wiremote.topology import NODES
 
 __all__ = [
@@ -82,6 +94,12 @@ __all__ = [
     "STREAMS",
     "STREAM_OF",
     "SYNC_STREAMS",
+    "LEAD_GROWTH_DIVISOR",
+    "LEAD_NS",
+    "NETWORK_STREAMS",
+    "UNCLOCKED_STREAMS",
+    "Message",
+    "TruthPose",
     "WINDOW",
     "Codec",
     "PeerClockView",
@@ -90,6 +108,26 @@ __all__ = [
     "decode_body",
     "encode_body",
 ]
+
+
+@dataclass(frozen=True, slots=True)
+class TruthPose:
+    """Robot service → camera service (simulation only): the world's true pose after a tick.
+
+    `sent_ns` is the robot host's monotonic clock (the world's time), not the robot node's
+    clock; the wheel speeds are the actual ones now in force (with slip)."""
+
+    seq: int
+    sent_ns: int
+    x_mm: float
+    y_mm: float
+    theta_rad: float
+    left_mm_s: float
+    right_mm_s: float
+
+
+# Every message the codec carries: the nodes' and the truth channel's.
+Message: TypeAlias = NodeMessage | TruthPose
 
 PROTOCOL_VERSION: Final = 1
 MAC_BYTES: Final = 32  # HMAC-SHA256
@@ -120,9 +158,22 @@ STREAMS: Final[dict[str, type[Message]]] = {
     "status": RobotStatus,
     "sync_request": SyncRequest,
     "sync_reply": SyncReply,
+    "truth": TruthPose,
 }
 STREAM_OF: Final = {cls: name for name, cls in STREAMS.items()}
 SYNC_STREAMS: Final = frozenset({"sync_request", "sync_reply"})
+# Not judged by the node's estimate of the sender's clock (see the module text).
+UNCLOCKED_STREAMS: Final = SYNC_STREAMS | {"truth"}
+# What crosses the network under study; `truth` has its own port.
+NETWORK_STREAMS: Final = frozenset(STREAMS) - {"truth"}
+# How far a message may lead the receiver's estimate of the sender's clock (ns). The truth
+# channel is one loopback or LAN hop sent every robot tick: 100 ms is far beyond its jitter.
+LEAD_NS: Final = {"truth": 100_000_000}
+# The bound widens by 1/LEAD_GROWTH_DIVISOR of the time since the stream last accepted a message,
+# so a reference set by a delayed first arrival (a socket's backlog at start) repairs itself
+# within about twice its error. While real messages flow (every robot tick) the widening stays
+# a few ms; a timestamp far in the future stays refused.
+LEAD_GROWTH_DIVISOR: Final = 2
 
 # How long a message stays useful (ns). Stage messages and status are superseded
 # every tick; a sync exchange stays valid for a couple of seconds.
@@ -304,12 +355,14 @@ class ReplayWindow:
 
 
 class _StreamState:
-    __slots__ = ("epoch", "window", "newest_sent_ns")
+    __slots__ = ("epoch", "window", "newest_sent_ns", "lead_ref_ns", "accepted_now_ns")
 
     def __init__(self, epoch: int) -> None:
         self.epoch = epoch
         self.window = ReplayWindow()
         self.newest_sent_ns: int | None = None
+        self.lead_ref_ns: int | None = None  # max(sent_ns − now) over accepted messages
+        self.accepted_now_ns: int | None = None  # the receiver's time at the latest acceptance
 
 
 class PeerClockView(Protocol):
@@ -366,17 +419,21 @@ class Codec:
             raise ValueError(f"{type(message).__name__} encodes to {len(data)} bytes > {MAX_DATAGRAM_BYTES}")
         return data
 
-    def decode(self, data: bytes, now_ns: int) -> tuple[str, Message]:
-        """(sender, message), or ProtocolError with the reason (also counted in `rejected`)."""
+    def decode(
+        self, data: bytes, now_ns: int, streams: Collection[str] | None = None
+    ) -> tuple[str, Message]:
+        """(sender, message), or ProtocolError with the reason (also counted in `rejected`).
+
+        `streams`, if given, are the only streams accepted (others are "malformed")."""
         try:
-            result = self._decode(data, now_ns)
+            result = self._decode(data, now_ns, streams)
         except ProtocolError as e:
             self.rejected[e.reason] += 1
             raise
         self.accepted += 1
         return result
 
-    def _decode(self, data: bytes, now_ns: int) -> tuple[str, Message]:
+    def _decode(self, data: bytes, now_ns: int, streams: Collection[str] | None) -> tuple[str, Message]:
         if not isinstance(data, (bytes, bytearray, memoryview)):
             raise _malformed("not bytes")
         size = len(data)
@@ -388,6 +445,8 @@ class Codec:
         if not hmac.compare_digest(tag, self._mac(body)):
             raise ProtocolError("auth", "bad MAC")
         sender, epoch, stream, message = decode_body(body)
+        if streams is not None and stream not in streams:
+            raise _malformed(f"{sender}/{stream}: not carried here")
         state = self._streams.get((sender, stream))
         if state is not None and epoch < state.epoch:
             raise ProtocolError("replay", f"{sender}/{stream} epoch {epoch} < {state.epoch}")
@@ -405,13 +464,24 @@ class Codec:
         new_process = known_epoch is not None and epoch > known_epoch
         clock = self.clocks.get(sender)
         # A restarted peer may run another clock: the old estimate cannot judge its age.
-        if stream not in SYNC_STREAMS and clock is not None and clock.synced and not new_process:
+        if stream not in UNCLOCKED_STREAMS and clock is not None and clock.synced and not new_process:
             age = now_ns - clock.to_local(message.sent_ns)
             if age > lifespan:
                 raise ProtocolError("stale", f"{sender}/{stream} {age} ns old")
+        lead_bound = LEAD_NS.get(stream)
+        lead = message.sent_ns - now_ns
+        if lead_bound is not None and state.lead_ref_ns is not None and state.accepted_now_ns is not None:
+            lead_bound += max(0, now_ns - state.accepted_now_ns) // LEAD_GROWTH_DIVISOR
+            if lead > state.lead_ref_ns + lead_bound:
+                raise ProtocolError(
+                    "stale", f"{sender}/{stream} {lead - state.lead_ref_ns} ns ahead of the sender's clock"
+                )
         state.window.accept(message.seq)
         if state.newest_sent_ns is None or message.sent_ns > state.newest_sent_ns:
             state.newest_sent_ns = message.sent_ns
+        if lead_bound is not None and (state.lead_ref_ns is None or lead > state.lead_ref_ns):
+            state.lead_ref_ns = lead
+        state.accepted_now_ns = now_ns
         self._streams[(sender, stream)] = state
         if known_epoch is None or epoch > known_epoch:
             self._peer_epochs[sender] = epoch
