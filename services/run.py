@@ -445,20 +445,24 @@ def run(
     key_file = os.environ.get("WIREMOTE_KEY_FILE")
     if key_file:
         key = Path(key_file).read_text().strip()
+    view = None
+    if foxglove is not None:  # checked before the directory is made: a missing extra leaves none
+        from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
+
+        try:
+            view = LiveView(config, foxglove)
+        except LiveViewUnavailable as e:
+            print(f"wiremote run: {e}", file=sys.stderr)
+            return EXIT_USAGE
     lock_fd, refusal = claim_directory(directory, force, "run")
     if refusal is not None:
         print(refusal, file=sys.stderr)
+        if view is not None:
+            view.close()
         return EXIT_USAGE
     try:
         feed = None
-        if foxglove is not None:
-            from services.live import DirectoryFeed, LiveView, LiveViewUnavailable
-
-            try:
-                view = LiveView(config, foxglove)
-            except LiveViewUnavailable as e:
-                print(f"wiremote run: {e}", file=sys.stderr)
-                return EXIT_USAGE
+        if view is not None:
             where = f"ws://{foxglove.host}:{view.port}"
             print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
             feed = DirectoryFeed(view, directory)
