@@ -20,7 +20,7 @@ import pytest
 
 from services.base import REJECT_LOG_PER_S, lock_directory
 from services.run import RUN_LOCK, System, claim_directory, realtime_summary
-from wiremote.config.schema import resolve
+from wiremote.config.resolution import resolve
 from wiremote.runs import layout
 from wiremote.runs.reader import read_table
 from wiremote.wire import codec as p
