@@ -183,9 +183,10 @@ def test_forged_and_flooded_truth_leave_the_deviation_as_clean(tmp_path):
     # Every flipped datagram that reached the camera is refused by its MAC (the kernel may drop a few).
     assert stats["rejected"]["auth"] >= 0.95 * FLOOD_COUNT
     assert flooded["rejected"]["auth"] == stats["rejected"]["auth"]  # --json has the true count
-    rows = read_table(flood_system.out / "camera.Rejected.csv")
+    rows = read_table(flood_system.out / "camera.Rejected.csv").dicts()
     assert len(rows) <= REJECT_LOG_PER_S * 12  # the log is rate-limited; the counts are not
-    assert stats["rejected_unlogged"]["auth"] == stats["rejected"]["auth"] - len(rows)
+    logged_auth = sum(1 for r in rows if r["reason"] == "auth")
+    assert stats["rejected_unlogged"]["auth"] == stats["rejected"]["auth"] - logged_auth
 
 
 # --- failures that must not look like success ------------------------------------------------------
