@@ -43,6 +43,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -110,7 +111,7 @@ class RunLogs:
         self._logs: dict[str, CsvLog] = {}
         self.live: Any = None  # a services.live.LiveView that also gets every row (--foxglove)
         self.failed: str | None = None
-        self.on_failure = lambda message: None
+        self.on_failure: Callable[[str], object] = lambda message: None
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
 

@@ -406,6 +406,8 @@ def finish(
     if system.failure is not None:
         facts["failure"] = system.failure
     try:
+        if system.go_ns is None or system.end_ns is None:
+            raise ValueError("the run never started")
         summary = realtime_summary(config, out, system.go_ns, system.end_ns, wall_s, **facts)
     except (OSError, ValueError, KeyError, IndexError, RunDirectoryError) as e:
         summary = failed_summary(config, out, system.go_ns, system.end_ns, str(e)) | {
@@ -517,8 +519,10 @@ def _run(
         }
         if bad:
             name = next(iter(bad))
+            go_ns, end_ns = system.go_ns, system.end_ns
+            ran_s = None if go_ns is None or end_ns is None else (end_ns - go_ns) * 1e-9
             system.failure = {"node": name, **describe_exit(bad[name]),
-                              "at_s": round((system.end_ns - system.go_ns) * 1e-9, 3)}  # fmt: skip
+                              "at_s": None if ran_s is None else round(ran_s, 3)}  # fmt: skip
             if reason := last_line(directory / f"{name}.stderr.log") or space_left(directory):
                 system.failure["stderr"] = reason
     facts = {"interrupted": True} if interrupted else {}

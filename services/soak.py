@@ -55,6 +55,7 @@ import time
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -342,8 +343,9 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_
                     if rss is not None:
                         memory.setdefault(name, []).append((round(t, 2), round(rss, 2)))
             killed = tuple(f.node for f in active if f.kind == "kill")
-            if system.check_failure(expected=killed) is not None:
-                unexpected.append(system.failure["node"])
+            failure = system.check_failure(expected=killed)
+            if failure is not None:
+                unexpected.append(failure["node"])
                 if progress_line:
                     progress_line(system.failure_line("soak"))
                 break
@@ -354,7 +356,9 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_
     summary, error = finish(system, config, wall_s, "soak")
     if error is not None or system.failure is not None and "deviation_mm" not in (summary or {}):
         # Nothing to analyse per phase: the failure (or the error) and the measured duration.
-        report = {"failure": system.failure, "error": error, "run_dir": str(out), "all_recovered": False}
+        report: dict[str, Any] = {
+            "failure": system.failure, "error": error, "run_dir": str(out), "all_recovered": False
+        }
         report["measured_s"] = (summary or {}).get("measured_s")
         with contextlib.suppress(OSError):
             (out / layout.SOAK_REPORT).write_text(json_text(report, indent=2) + "\n")

@@ -29,6 +29,7 @@ from typing import Final
 
 from wiremote.nodes.messages import Message
 from wiremote.wire.codec import MAC_BYTES, STREAM_OF, STREAMS
+from wiremote.wire.codec import Message as WireMessage
 
 __all__ = ["REALTIME_EPOCH", "array_header_bytes", "datagram_bytes", "int_bytes"]
 
@@ -76,7 +77,7 @@ def _str_bytes(text: str) -> int:
     return 1 + n if n < 32 else 2 + n if n < 0x100 else 3 + n
 
 
-def _layout(cls: type[Message]) -> tuple[int, tuple[tuple[str, int], ...]]:
+def _layout(cls: type[WireMessage]) -> tuple[int, tuple[tuple[str, int], ...]]:
     """(the bytes that do not depend on the values, the fields whose size does)."""
     stream = STREAM_OF[cls]
     payload = [
