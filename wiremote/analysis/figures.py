@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from wiremote.analysis.metrics import FLAG_MARK, PROGRESS_FLAG_RATIO
+from wiremote.analysis.placement_map import MapCell, MapOutcome, cell_label, figure_name
 from wiremote.analysis.summary import deviation_of
 from wiremote.analysis.sweep import mean_ci95
 from wiremote.config import build
@@ -23,6 +24,8 @@ __all__ = [
     "deviation_figure",
     "link_delay_figure",
     "path_figure",
+    "placement_map_figure",
+    "placement_map_figures",
     "sweep_figure",
     "wheels_figure",
 ]
@@ -270,3 +273,94 @@ def sweep_figure(
     else:
         ax.legend(fontsize=8, loc="best")
     return _save(fig, path)
+
+
+# One colour per cut, the same in every map (tab10's first six: distinct in print and for most
+# colour-blind readers as well as any six categorical colours can be).
+CUT_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b")
+
+
+def placement_map_figure(
+    cells: list[MapCell], path: Path, title: str = "", repeats: int | None = None
+) -> Path:
+    """The placement map of one third-axis value: delay mean across, jitter up.
+
+    Each cell is the winning cut's colour with its number and margin (mm) over the runner-up:
+    saturated where the win is clear or the only cut keeping up ('only'), pale and hatched where
+    the 95% intervals of winner and runner-up overlap ('tie'), grey and cross-hatched with '!'
+    where no cut keeps up."""
+    from matplotlib.patches import Patch, Rectangle
+
+    plt = _plt()
+    means = list(dict.fromkeys(c.delay_mean_ms for c in cells))
+    jitters = list(dict.fromkeys(c.jitter_ms for c in cells))
+    fig, ax = plt.subplots(figsize=(1.25 * len(means) + 3.2, 0.9 * len(jitters) + 1.8))
+    for c in cells:
+        x, y = means.index(c.delay_mean_ms), jitters.index(c.jitter_ms)
+        v = c.verdict
+        if v.flagged or v.winner is None:
+            face, hatch, alpha = "0.85", "xx", 1.0
+        else:
+            face, hatch, alpha = CUT_COLOURS[v.winner], "//" if v.tie else None, 0.35 if v.tie else 1.0
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, facecolor=face, alpha=alpha, edgecolor="none"))
+        if hatch:
+            ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, hatch=hatch, edgecolor="0.5", lw=0))
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), 1, 1, fill=False, edgecolor="white", lw=1.5))
+        ax.text(
+            x,
+            y,
+            cell_label(v),
+            ha="center",
+            va="center",
+            fontsize=9,
+            fontweight="bold",
+            bbox={"boxstyle": "round,pad=0.25", "facecolor": "white", "alpha": 0.8, "edgecolor": "none"},
+        )
+    ax.set_xlim(-0.5, len(means) - 0.5)
+    ax.set_ylim(-0.5, len(jitters) - 0.5)
+    ax.set_xticks(range(len(means)), [f"{m:g}" for m in means])
+    ax.set_yticks(range(len(jitters)), [f"{j:g}" for j in jitters])
+    ax.set_xlabel("wireless delay mean (ms)")
+    ax.set_ylabel("wireless delay jitter (ms)")
+    used = sorted({c.verdict.winner for c in cells if c.verdict.winner is not None})
+    handles = [
+        Patch(facecolor=CUT_COLOURS[k], label=f"cut {k} wins (+margin mm; only: no other keeps up)")
+        for k in used
+    ]
+    handles += [
+        Patch(
+            facecolor="0.8", hatch="//", edgecolor="0.5", label="tie: 95% CIs of winner and runner-up overlap"
+        ),
+        Patch(
+            facecolor="0.85",
+            hatch="xx",
+            edgecolor="0.5",
+            label=f"! no cut keeps progress ≥ {PROGRESS_FLAG_RATIO:g}",
+        ),
+    ]
+    ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    n = f", {repeats} paired repeats" if repeats else ""
+    ax.set_title(
+        (f"{title}\n" if title else "")
+        + "winning cut (lowest mean deviation rms among cuts with progress ≥ "
+        + f"{PROGRESS_FLAG_RATIO:g} of ideal)\nand its margin over the runner-up (mm){n}; "
+        + "cut k: the controller runs steps 1..k",
+        fontsize=8,
+    )
+    return _save(fig, path)
+
+
+def placement_map_figures(outcome: MapOutcome) -> list[Path]:
+    """One placement_map_figure per value of the map's third axis (one in all without it)."""
+    values = list(dict.fromkeys(c.axis_value for c in outcome.cells))
+    written = []
+    for i, value in enumerate(values):
+        written.append(
+            placement_map_figure(
+                [c for c in outcome.cells if c.axis_value == value],
+                outcome.out / figure_name(i, outcome.axis_key, value),
+                title=f"{outcome.axis_key} = {value}" if outcome.axis_key else "",
+                repeats=outcome.repeats,
+            )
+        )
+    return written

@@ -184,9 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_sim)
     _register_services(subparsers)
     register_netem_commands(subparsers)
-    from wiremote.cli import report, sweep
+    from wiremote.cli import map, report, sweep
 
     sweep.register(subparsers)
+    map.register(subparsers)
     report.register(subparsers, add_run_options)
     one_line_errors(parser)
     for sub in subparsers.choices.values():

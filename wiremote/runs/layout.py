@@ -29,6 +29,8 @@ __all__ = [
     "LINKS_COLUMNS",
     "LINK_DROPS",
     "LINK_DROPS_COLUMNS",
+    "MAP_FIGURE",
+    "MAP_TABLE",
     "OLD_GROUND_TRUTH",
     "POSE_COLUMNS",
     "REALTIME_TRUTH_COLUMNS",
@@ -56,6 +58,8 @@ INCARNATIONS = "incarnations"
 SOAK_REPORT = "soak.json"
 SWEEP_RESULTS = "results.csv"
 SWEEP_META = "sweep.json"
+MAP_TABLE = "map.csv"  # `wiremote map`: one row per cell and cut, beside the sweep's results.csv
+MAP_FIGURE = "map.png"  # its heatmap; map-<n>-<axis value>.png per value of a third axis
 
 # The true state at a robot tick, common to both modes.
 POSE_COLUMNS = (

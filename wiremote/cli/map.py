@@ -1,0 +1,189 @@
+"""`wiremote map`: the placement map (the logic is wiremote.analysis.placement_map)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from wiremote.analysis.metrics import PROGRESS_FLAG_RATIO
+from wiremote.analysis.placement_map import (
+    CUTS,
+    DEFAULT_JITTERS_MS,
+    DEFAULT_MEANS_MS,
+    DEFAULT_PROFILE,
+    DEFAULT_REPEATS,
+    LINK_KEY,
+    MIN_REPEATS,
+    format_map,
+    parse_axis,
+    parse_cuts,
+    parse_times_ms,
+    run_map,
+)
+from wiremote.analysis.sweep import RESULTS, SweepError
+from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
+from wiremote.runs import layout
+from wiremote.runs.writer import json_text
+
+
+def _csv(values) -> str:
+    return ",".join(f"{v:g}" for v in values)
+
+
+DESCRIPTION = f"""\
+Which cut of the control pipeline wins where: simulate every cut (0-5; cut k: the controller runs
+steps 1..k, the robot the rest; 0 = robot-side, 5 = controller-side control) over a grid of
+wireless-link conditions, --repeats paired runs each (run r of every cell and cut has the same
+seed, so the cuts see the same slip and link draws).
+
+Axes: the wireless delay mean (--means, across) × its jitter (--jitters, up), as the profile
+--profile of {LINK_KEY} (default '{DEFAULT_PROFILE}': netem's uniform ±jitter, a draw below 0 sent
+at once, delivered in order; the reverse link copies it unless the config sets one); and optionally
+a third axis, --axis KEY=V1,V2 (any config key, e.g. trajectory.kind=figure8,polyline or
+'slip.world_sd_mm_s=[[0,0],[5.71,33.6]]'): one heatmap per value.
+
+Reading a heatmap: a cell's colour and number are the winning cut, the lowest mean deviation rms
+among the cuts whose mean progress is at least {PROGRESS_FLAG_RATIO:g} of the ideal run's; below it,
+'+X.X' is the margin (mm) over the runner-up. 'tie' (hatched): the 95% confidence intervals of
+winner and runner-up overlap, so the runs do not separate them. 'only': a single cut keeps up.
+'!' (grey, cross-hatched): no cut keeps up; the lowest deviation is shown but means nothing.
+
+The runs are a `wiremote sweep` (OUT/results.csv, OUT/sweep.json; parallel processes or a Dask
+cluster; a rerun with the same --out skips finished runs, so a killed map resumes). Writes
+OUT/{layout.MAP_TABLE} (one row per cell and cut: mean and 95% CI of deviation rms and progress
+ratio, rank, and the cell's winner, runner-up, margin, tie and flag) and the heatmaps
+(OUT/{layout.MAP_FIGURE}; with --axis, OUT/map-N-KEY=VALUE.png).
+"""
+
+
+def register(subparsers) -> None:
+    """The `map` command."""
+    p = subparsers.add_parser(
+        "map",
+        help="the placement map: which cut wins where, over a grid of link conditions",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--means",
+        default=_csv(DEFAULT_MEANS_MS),
+        metavar="MS,MS,…",
+        help=f"wireless delay means (ms), the x axis (default {_csv(DEFAULT_MEANS_MS)})",
+    )
+    p.add_argument(
+        "--jitters",
+        default=_csv(DEFAULT_JITTERS_MS),
+        metavar="MS,MS,…",
+        help=f"wireless delay jitters (ms), the y axis (default {_csv(DEFAULT_JITTERS_MS)})",
+    )
+    p.add_argument(
+        "--profile",
+        default=DEFAULT_PROFILE,
+        metavar="TEMPLATE",
+        help="the wireless link's netem profile, with {mean_ms} and {jitter_ms} in it "
+        f"(default '{DEFAULT_PROFILE}')",
+    )
+    p.add_argument(
+        "--axis",
+        metavar="KEY=V1,V2,…",
+        help="a third axis: values of one config key, as `sweep --grid`; one heatmap per value",
+    )
+    p.add_argument(
+        "--cuts", default=_csv(CUTS), metavar="K,K,…", help=f"the cuts to compare (default {_csv(CUTS)})"
+    )
+    p.add_argument(
+        "--repeats",
+        type=REPEATS,
+        default=DEFAULT_REPEATS,
+        metavar="N",
+        help=f"paired runs per cell and cut, at least {MIN_REPEATS} (default {DEFAULT_REPEATS})",
+    )
+    p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="base override; repeatable",
+    )
+    p.add_argument("--seed", type=SEED, help="base seed the runs' seeds are derived from")
+    p.add_argument(
+        "--duration",
+        type=DURATION_S,
+        metavar="SECONDS",
+        help="length of each run (default the config's, 30 s)",
+    )
+    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on this Dask distributed scheduler (tcp://host:8786) instead; needs wiremote[cluster]",
+    )
+    p.add_argument(
+        "--out",
+        type=out_dir,
+        required=True,
+        metavar="DIR",
+        help="map directory (map.csv, heatmaps, results.csv)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: when stderr is a terminal)",
+    )
+    p.set_defaults(func=cmd_map)
+
+
+def cmd_map(args) -> int:
+    """Run (or resume) the map, write its table and heatmaps, print the verdicts; 2 for bad input."""
+    from wiremote.analysis.figures import placement_map_figures
+
+    try:
+        outcome = run_map(
+            args.out,
+            means_ms=parse_times_ms("--means", args.means),
+            jitters_ms=parse_times_ms("--jitters", args.jitters),
+            axis=parse_axis(args.axis) if args.axis is not None else None,
+            cuts=parse_cuts(args.cuts),
+            repeats=args.repeats,
+            template=args.profile,
+            config_file=args.config,
+            overrides=args.overrides,
+            seed=args.seed,
+            duration_s=args.duration,
+            jobs=args.jobs,
+            scheduler=args.scheduler,
+            progress=args.progress,
+        )
+    except SweepError as e:
+        print(f"wiremote map: {e}", file=sys.stderr)
+        return 2
+    outcome.files += placement_map_figures(outcome)
+    if args.json:
+        print(
+            json_text(
+                {
+                    "out": str(outcome.out),
+                    "runs": outcome.runs,
+                    "executed": outcome.executed,
+                    "skipped": outcome.skipped,
+                    "repeats": outcome.repeats,
+                    "wall_s": outcome.wall_s,
+                    "axis": outcome.axis_key,
+                    "cells": [c.as_json(outcome.axis_key) for c in outcome.cells],
+                    "files": [str(f) for f in outcome.files],
+                }
+            )
+        )
+    else:
+        print(format_map(outcome.cells, outcome.axis_key))
+        print(
+            f"ran {outcome.executed}, skipped {outcome.skipped} already in {outcome.out / RESULTS} "
+            f"({outcome.wall_s:.1f} s)"
+        )
+        for f in outcome.files:
+            print(f"wrote {f}")
+    return 0
