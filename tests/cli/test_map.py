@@ -139,6 +139,11 @@ def test_a_third_axis_gives_a_heatmap_per_value(tmp_path, capsys):
         (["--profile", "delay {mean_ms}ms {jitter_ms}ms bogus"], "config"),
         (["--axis", "placement.architecture=0,5"], "--cuts"),
         (["--axis", "no.such.key=1,2"], "no.such.key"),
+        (
+            ["--axis", "trajectory.kind=circle,circle"],
+            "--axis 'trajectory.kind=circle,circle': a value is repeated",
+        ),
+        (["--axis", ""], "--axis '': expected KEY=V1,V2"),
         (["--jobs", "0"], "--jobs"),
     ],
 )

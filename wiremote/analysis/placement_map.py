@@ -137,7 +137,10 @@ def parse_cuts(text: str) -> tuple[int, ...]:
 
 def parse_axis(item: str) -> tuple[str, list]:
     """The third axis, KEY=V1,V2 as `sweep --grid`; not one of the map's own keys."""
-    key, values = parse_grid(item)
+    try:
+        key, values = parse_grid(item)
+    except SweepError as e:
+        raise SweepError(str(e).replace("--grid", "--axis", 1)) from None
     if key in (LINK_KEY, ARCHITECTURE_KEY):
         raise SweepError(f"--axis {key}: the map's own axes (use --means, --jitters, --profile, --cuts)")
     return key, values
