@@ -1,7 +1,7 @@
-"""The report's figures: matplotlib with the Agg backend (no display), PNG files.
+"""The report's and the placement map's figures: matplotlib with the Agg backend (no display), PNG files.
 
-Each function takes loaded data (wiremote.runs.reader, with its summary) and a file name, and returns
-the path written.
+Each function takes loaded data (wiremote.runs.reader, with its summary, or the map's cells) and a
+file name, and returns the path written.
 """
 
 from __future__ import annotations
