@@ -298,6 +298,7 @@ def placement_map_figure(
     for c in cells:
         x, y = means.index(c.delay_mean_ms), jitters.index(c.jitter_ms)
         v = c.verdict
+        hatch: str | None
         if v.flagged or v.winner is None:
             face, hatch, alpha = "0.85", "xx", 1.0
         else:
