@@ -115,6 +115,11 @@ class _VariablePeriod(SendStrategy):
         self._deadline_ns: int | None = None
         self._sent_ns: dict[int, int] = {}
         self._last_echo_seq = -1
+        # Messages the last echo stood for: 1 + those lost (or overtaken, which the
+        # receiver ignores) since the echo before it. Every missing one lengthens the
+        # interval between deliveries, which is what the receiver's age depends on.
+        self._echo_gap = 1
+        self._last_echo_sent_ns: int | None = None
         self._phase = "start"
 
     @property
@@ -150,11 +155,13 @@ class _VariablePeriod(SendStrategy):
     def on_echo(self, seq: int, delay_ns: int, now_ns: int) -> None:
         if seq <= self._last_echo_seq:
             return  # reordered: an older message arrived after a newer one
+        self._echo_gap = seq - self._last_echo_seq if self._last_echo_seq >= 0 else 1
         self._last_echo_seq = seq
         sent_ns = self._sent_ns.get(seq)
         if sent_ns is None:
             return
         self._on_delay(seq, sent_ns, delay_ns * 1e-6, now_ns)
+        self._last_echo_sent_ns = sent_ns
 
     def _after_send(self, sent_ns: int) -> None:
         pass
@@ -163,16 +170,53 @@ class _VariablePeriod(SendStrategy):
         raise NotImplementedError
 
 
+def _half_width(d: list[float], z: float) -> float:
+    """z · standard error of the mean of `d`, inflated for the lag-1 autocorrelation
+    that queueing gives consecutive delays (iid errors would be too optimistic)."""
+    n = len(d)
+    if n < 3:
+        return math.inf
+    m = sum(d) / n
+    var = sum((x - m) ** 2 for x in d) / (n - 1)
+    if var == 0.0:
+        return 0.0
+    rho = sum((d[i] - m) * (d[i + 1] - m) for i in range(n - 1)) / ((n - 1) * var)
+    rho = min(max(rho, 0.0), 0.95)
+    return z * math.sqrt(var / n * (1 + rho) / (1 - rho))
+
+
 class _Samples:
     """Delay samples of one measurement window: mean, confidence half-width, trend."""
 
     def __init__(self, maxlen: int | None = None):
         self.t_s: deque[float] = deque(maxlen=maxlen)
         self.d_ms: deque[float] = deque(maxlen=maxlen)
+        self.gaps: deque[int] = deque(maxlen=maxlen)  # messages each echo stood for (1: none lost)
+        self._gap_sum = 0
 
-    def add(self, t_s: float, delay_ms: float) -> None:
+    def add(self, t_s: float, delay_ms: float, gap: int = 1) -> None:
+        if self.gaps.maxlen is not None and len(self.gaps) == self.gaps.maxlen:
+            self._gap_sum -= self.gaps[0]
         self.t_s.append(t_s)
         self.d_ms.append(delay_ms)
+        self.gaps.append(gap)
+        self._gap_sum += gap
+
+    def gap_mean(self) -> float:
+        """Messages sent per message delivered: the mean interval between deliveries is this
+        times the period (exactly 1.0 while nothing is lost)."""
+        return self._gap_sum / len(self.gaps) if self.gaps else 1.0
+
+    def cost(self, period_ms: float) -> float:
+        """Mean peak age at the receiver at this period: mean inter-delivery interval + mean delay."""
+        return period_ms * self.gap_mean() + self.mean()
+
+    def cost_half_width(self, period_ms: float, z: float) -> float:
+        """Confidence half-width of `cost`: the delay's and the interval's, added (conservative)."""
+        hw = self.half_width(z)
+        if self._gap_sum == len(self.gaps):
+            return hw  # nothing lost: the interval is the period, known exactly
+        return hw + period_ms * _half_width([float(g) for g in self.gaps], z)
 
     def __len__(self) -> int:
         return len(self.d_ms)
@@ -182,6 +226,8 @@ class _Samples:
         out = cls()
         out.d_ms.extend(delays_ms)
         out.t_s.extend(range(len(delays_ms)))
+        out.gaps.extend([1] * len(delays_ms))
+        out._gap_sum = len(delays_ms)
         return out
 
     def mean(self) -> float:
@@ -190,17 +236,7 @@ class _Samples:
     def half_width(self, z: float) -> float:
         """z · standard error of the mean, inflated for the lag-1 autocorrelation
         that queueing gives consecutive delays (iid errors would be too optimistic)."""
-        n = len(self.d_ms)
-        if n < 3:
-            return math.inf
-        d = list(self.d_ms)
-        m = sum(d) / n
-        var = sum((x - m) ** 2 for x in d) / (n - 1)
-        if var == 0.0:
-            return 0.0
-        rho = sum((d[i] - m) * (d[i + 1] - m) for i in range(n - 1)) / ((n - 1) * var)
-        rho = min(max(rho, 0.0), 0.95)
-        return z * math.sqrt(var / n * (1 + rho) / (1 - rho))
+        return _half_width(list(self.d_ms), z)
 
     def trend(self) -> tuple[float, float]:
         """Least-squares slope of delay over send time (ms per s) and its t statistic."""
@@ -360,9 +396,10 @@ class PeriodDelayOptimiser(_VariablePeriod):
         s = self._samples
         if self._phase == "dwell" and len(s) >= self.params.min_samples:
             assert self.best is not None
+            period_ms = self.grid_ms[self.best]
             self.best_delay_ms = s.mean()
-            self.best_half_width_ms = s.half_width(self.params.confidence_z)
-            self.best_cost_ms = self.grid_ms[self.best] + self.best_delay_ms
+            self.best_half_width_ms = s.cost_half_width(period_ms, self.params.confidence_z)
+            self.best_cost_ms = s.cost(period_ms)
 
     # --- measurements ---------------------------------------------------------------
     def _on_delay(self, seq: int, sent_ns: int, delay_ms: float, now_ns: int) -> None:
@@ -376,7 +413,7 @@ class PeriodDelayOptimiser(_VariablePeriod):
             return
         if sent_ns < self._settle_until_ns:
             return
-        self._samples.add(sent_ns * 1e-9, delay_ms)
+        self._samples.add(sent_ns * 1e-9, delay_ms, self._echo_gap)
         if self._phase == "probe":
             self._check_probe(now_ns)
         elif self._phase == "dwell":
@@ -388,7 +425,7 @@ class PeriodDelayOptimiser(_VariablePeriod):
         if len(s) < p.min_samples:
             return False
         slope, t = s.trend()
-        cost = self.period_ms + s.mean()
+        cost = s.cost(self.period_ms)
         return t > p.trend_t and slope * s.span_s() > p.trend_rise * cost
 
     def _check_probe(self, now_ns: int) -> None:
@@ -397,9 +434,8 @@ class PeriodDelayOptimiser(_VariablePeriod):
         n = len(s)
         if n < p.min_samples:
             return
-        mean = s.mean()
-        hw = s.half_width(p.confidence_z)
-        cost = self.period_ms + mean
+        hw = s.cost_half_width(self.period_ms, p.confidence_z)
+        cost = s.cost(self.period_ms)
         compare = self.best is not None and self.index != self.best
         clearly_worse = compare and cost - hw > self.best_cost_ms + self.best_half_width_ms
         if clearly_worse or self._queue_building():
@@ -424,8 +460,8 @@ class PeriodDelayOptimiser(_VariablePeriod):
                 self._probe_failed(now_ns)
             return
         mean = s.mean()
-        hw = s.half_width(p.confidence_z)
-        cost = self.period_ms + mean
+        hw = s.cost_half_width(self.period_ms, p.confidence_z)
+        cost = s.cost(self.period_ms)
         building = self._queue_building()
         if self.best is None or self.index == self.best:
             self.best, self.best_cost_ms, self.best_delay_ms, self.best_half_width_ms = (
@@ -604,6 +640,9 @@ class AgeControl(_VariablePeriod):
         self._epoch_start_ns: int | None = None
         self._epoch_sends: list[int] = []
         self._epoch_delays: list[float] = []
+        # Send-time gaps between consecutive delivered messages: a lost one lengthens
+        # the gap, as it lengthens the interval between deliveries at the receiver.
+        self._epoch_intervals_ms: list[float] = []
         self._rtt_ms: float | None = None
         self._previous: tuple[float, float, float, float] | None = None  # age, backlog, delay se, period
         self._last_direction = 0
@@ -620,6 +659,7 @@ class AgeControl(_VariablePeriod):
         self._epoch_start_ns = now_ns
         self._epoch_sends = []
         self._epoch_delays = []
+        self._epoch_intervals_ms = []
 
     def _after_send(self, sent_ns: int) -> None:
         epoch_start_ns = self._epoch_start_ns
@@ -643,6 +683,8 @@ class AgeControl(_VariablePeriod):
         if self._epoch_start_ns is None or sent_ns < self._epoch_start_ns:
             return  # sent at an earlier epoch's rate
         self._epoch_delays.append(delay_ms)
+        if self._last_echo_sent_ns is not None and self._last_echo_sent_ns >= self._epoch_start_ns:
+            self._epoch_intervals_ms.append((sent_ns - self._last_echo_sent_ns) * 1e-6)
         if (now_ns - self._epoch_start_ns) * 1e-6 >= self._epoch_ms() and len(self._epoch_delays) >= (
             p.min_samples
         ):
@@ -657,10 +699,13 @@ class AgeControl(_VariablePeriod):
             return
         z_ms = sum(gaps_ms) / len(gaps_ms)
         delay_ms = sum(self._epoch_delays) / len(self._epoch_delays)
+        # The age at the receiver: from the intervals between deliveries (the send
+        # gaps of the delivered messages), so that losses count.
+        ys = self._epoch_intervals_ms or gaps_ms
         if p.objective == "age":
-            age_ms = sum(g * g for g in gaps_ms) / (2 * sum(gaps_ms)) + delay_ms
+            age_ms = sum(y * y for y in ys) / (2 * sum(ys)) + delay_ms
         else:
-            age_ms = z_ms + delay_ms
+            age_ms = sum(ys) / len(ys) + delay_ms
         backlog = delay_ms / z_ms
         se_ms = _Samples.from_values(self._epoch_delays).half_width(1.0)
         if self._previous is None:

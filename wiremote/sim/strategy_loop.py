@@ -1,9 +1,10 @@
 """A send strategy against one link model, in virtual time: the stream and its echoes alone.
 
 Pure and deterministic (the link model is seeded). It reproduces what the
-controller's stage stream sees in the full simulator — the receiver echoes the
-newest message it has received once per tick, and the echo reaches the sender
-after `echo_delay_ms` — without the control loop around it, so that a strategy
+controller's stage stream sees in the full simulator — once per tick the receiver
+echoes every message that arrived since its previous echo and was newer than
+the newest it had (up to MAX_ECHOES_PER_STATUS, as the robot does), and the echo
+reaches the sender after `echo_delay_ms` — without the control loop around it, so that a strategy
 can be checked against queueing theory in milliseconds of wall time.
 """
 
@@ -13,6 +14,7 @@ import heapq
 from collections.abc import Sequence
 
 from netem import LinkModel, Profile
+from wiremote.nodes.node import MAX_ECHOES_PER_STATUS
 from wiremote.nodes.strategies import SendStrategy
 from wiremote.sim.simulator import LinkRecord
 
@@ -37,7 +39,7 @@ def drive(
     pending_changes = sorted(((int(at * 1e6), p) for at, p in changes), key=lambda c: c[0])
     in_flight: list[tuple[int, int]] = []  # (release_ns, seq)
     echoes: list[tuple[int, int, int]] = []  # (arrives at sender, seq, delay_ns)
-    newest = (-1, 0)  # the receiver's newest seq and when it arrived
+    newest = -1  # the receiver's newest seq
     sent_at: dict[int, int] = {}
     seq = 0
     next_tick_ns = 0
@@ -53,12 +55,15 @@ def drive(
             strategy.on_echo(echo_seq, delay_ns, t)
             next_send_ns = max(t, strategy.next_send_ns(t))
         elif next_tick_ns == t:
+            echoed = 0
+            # In arrival order; one that arrives after a newer one is outdated and not echoed.
             while in_flight and in_flight[0][0] <= t:
                 release_ns, s = heapq.heappop(in_flight)
-                if s > newest[0]:
-                    newest = (s, release_ns)
-            if newest[0] >= 0:
-                heapq.heappush(echoes, (t + echo_ns, newest[0], newest[1] - sent_at[newest[0]]))
+                if s > newest:
+                    newest = s
+                    if echoed < MAX_ECHOES_PER_STATUS:
+                        heapq.heappush(echoes, (t + echo_ns, s, release_ns - sent_at[s]))
+                        echoed += 1
             next_tick_ns += tick_ns
         else:
             verdict = link.submit(t, size_bytes)
