@@ -29,6 +29,17 @@ BAD = [
         + ["--set", "sender.max_period_ms=20"],
         "sender.min_period_ms",
     ),
+    # The robot's status must reach the controller at least twice per watchdog timeout.
+    (["--set", "status_sender.period_ms=150"], "status_sender.period_ms"),
+    (
+        ["--set", "status_sender.strategy=optimal", "--set", "status_sender.max_period_ms=101"],
+        "status_sender.max_period_ms",
+    ),
+    (
+        ["--set", "status_sender.strategy=acp", "--set", "status_sender.min_period_ms=60"],
+        "status_sender.min_period_ms",
+    ),
+    (["--set", "status_sender.strategy=tick"], "status_sender.strategy"),
     (["--set", "trajectory.size_mm=1e308"], "trajectory.size_mm"),
     (
         ["--set", "trajectory.kind=polyline", "--set", "trajectory.waypoints_mm=[[0, 0], [1e308, 0]]"],
@@ -96,6 +107,11 @@ def test_valid_edges_of_the_ranges_still_resolve():
         ]
     )
     assert config["duration_s"] == 86400.0 and config["sender.max_period_ms"] == 100.0
+    # The status stream's bounds: exactly half the watchdog resolves.
+    status = resolve(overrides=["status_sender.strategy=optimal", "status_sender.max_period_ms=100"])
+    assert status["status_sender.max_period_ms"] == 100.0
+    assert build.status_strategy(resolve(overrides=[])) is None  # default: a status every robot tick
+    assert build.status_strategy(resolve(overrides=["status_sender.period_ms=20"])).period_ms == 20.0
     # A fixed sender ignores the variable strategies' bounds, as before.
     assert resolve(overrides=["sender.min_period_ms=60"])["sender.min_period_ms"] == 60.0
 

@@ -396,3 +396,39 @@ def test_true_peak_age_against_the_optimum(name, profile):
     assert round(peak_ms, 3) == PINNED_PEAK_MS[(name, profile)]
     if abs(peak_ms / target_ms - 1) > rel:
         pytest.xfail(f"{name} on {profile}: {peak_ms:.2f} ms, more than {rel:.0%} above {target_ms} ms")
+
+
+# --- the robot's status stream ----------------------------------------------------------
+
+
+def status_summary(overrides: list[str]) -> dict:
+    """The `senders.status` block and the stage stream's figures of a 20 s run, seed 7."""
+    c = resolve(overrides=overrides, seed=7, duration_s=20.0)
+    s = sim_summary(simulate(c, keep_events=False))
+    return s["senders"] | {
+        "stage_stream": s["streams"]["stage"],
+        "watchdog_stops": s["robot"]["watchdog_stops"],
+    }
+
+
+def test_status_stream_default_is_the_robot_tick():
+    s = status_summary([])
+    assert s["status"]["strategy"] == "fixed" and s["status"]["mean_period_ms"] == 10.0
+    assert s["stage"] == sim_summary(simulate(resolve(overrides=[], seed=7, duration_s=20.0)))["sender"]
+
+
+@pytest.mark.parametrize("name", ["optimal", "acp"])
+def test_status_stream_strategies_on_a_queueing_reverse_link(name):
+    # D/M/1 with a 5-message buffer on the status link (service exp 4 ms): the robot's
+    # status leaves on its strategy's schedule; the controller echoes it with StatusEcho.
+    link_key = "links.robot_controller=service exp 4ms limit 5"
+    fixed = status_summary([link_key])
+    got = status_summary([link_key, f"status_sender.strategy={name}"])
+    print(name, got["status"], "fixed:", fixed["status"]["mean_peak_age_ms"])
+    assert got["status"]["strategy"] == name and got["watchdog_stops"] == 0
+    # Adaptive: the period moved off the tick; the stage stream still reaches the robot.
+    assert got["status"]["mean_period_ms"] != 10.0
+    assert got["stage_stream"]["delivered"] > 0.99 * got["stage_stream"]["sent"]
+    # Pinned (seed 7, 20 s, from the 10 ms tick; D/M/1 optimum of S = 4 ms: 12.59 ms).
+    pinned = {"optimal": 13.791111964252552, "acp": 15.599433143652561}
+    assert got["status"]["mean_peak_age_ms"] == pinned[name]

@@ -44,6 +44,9 @@ SCENARIOS = {
     "jittery_fifo": [JITTERY_FIFO],
     # The adaptive sender moves its deadlines between sends: its skipped-slot path runs.
     "jittery_fifo_optimal": [JITTERY_FIFO, "sender.strategy=optimal"],
+    # The robot's status stream with the optimiser, over a queueing reverse link: the
+    # robot sends on its own schedule and the controller echoes it (StatusEcho).
+    "status_optimal": ["links.robot_controller=service exp 4ms limit 5", "status_sender.strategy=optimal"],
 }
 CASES = [(scenario, cut) for scenario in SCENARIOS for cut in range(6)]
 # Wall-clock figures are the only ones that are not a function of the seed.

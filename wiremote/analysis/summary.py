@@ -71,7 +71,8 @@ def summarise(run: RunData) -> dict:
         else:
             sent, released = s.sent_ns[keep], s.released_ns[keep]
         links[name] = m.link_summary(sent, released, s.dropped)
-    sender = m.sender_summary(c["sender.strategy"], [], []) | m.age_summary([], [])
+    strategies = {"stage": c["sender.strategy"], "status": c["status_sender.strategy"]}
+    senders = {name: m.sender_summary(strategies[name], [], []) | m.age_summary([], []) for name in STREAMS}
     streams = {}
     for name, (link, kinds) in STREAMS.items():
         series = run.links.get(link)
@@ -83,15 +84,15 @@ def summarise(run: RunData) -> dict:
             of_stream &= in_window
         sent, released = series.sent_ns[of_stream], series.released_ns[of_stream]
         streams[name] = {"link": link} | m.stream_summary(sent, released)
-        if name != "stage":
-            continue
-        if run.sender_estimate is None:
+        # The stage stream's sender figures are its own estimate in a real-time run; the
+        # status stream's are the true ones in every mode (the robot logs no estimate).
+        if name != "stage" or run.sender_estimate is None:
             own_sent = sent
             delay_ms = np.where(released >= 0, (released - sent) * 1e-6, np.nan)
         else:
             own_sent = run.sender_estimate.sent_ns[of_stream]
             delay_ms = run.sender_estimate.delay_ms[of_stream]
-        sender = m.sender_summary(c["sender.strategy"], own_sent, delay_ms) | m.age_summary(sent, released)
+        senders[name] = m.sender_summary(strategies[name], own_sent, delay_ms) | m.age_summary(sent, released)
     s_mm, deviation_mm = tracking_of(run)
     path = build.path(c)
     summary = {
@@ -104,7 +105,8 @@ def summarise(run: RunData) -> dict:
         "deviation_mm": m.deviation_summary(truth["t_s"], deviation_mm, c["warmup_s"]),
         "progress": m.progress_summary(truth["t_s"], s_mm, c["warmup_s"], path, ideal_distance_mm(c)),
         "links": links,
-        "sender": sender,
+        "sender": senders["stage"],
+        "senders": senders,
         "streams": streams,
         "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
         "rejected": m.rejected_summary({node: run.events(node, ev.Rejected) for node in NODES}),

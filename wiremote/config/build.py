@@ -41,6 +41,7 @@ __all__ = [
     "rngs",
     "robot_node",
     "robot_params",
+    "status_strategy",
     "strategy",
     "world",
 ]
@@ -130,6 +131,32 @@ def strategy(c: Config) -> SendStrategy:
     )
 
 
+def status_strategy(c: Config) -> SendStrategy | None:
+    """The send strategy of the robot's status stream, from the status_sender.* keys; None:
+    a status with every robot tick (the default, `fixed` with period 0)."""
+    name, period_ms = c["status_sender.strategy"], c["status_sender.period_ms"]
+    if name == "fixed" and period_ms == 0:
+        return None
+    return make_strategy(
+        name,
+        period_ms or c["robot.tick_ms"],
+        min_period_ms=c["status_sender.min_period_ms"],
+        max_period_ms=c["status_sender.max_period_ms"],
+        watchdog_ms=c["robot.command_timeout_ms"],
+        optimal=dict(
+            step_ratio=c["sender.optimal.step_ratio"],
+            precision=c["sender.optimal.precision"],
+            max_probe_ms=c["sender.optimal.max_probe_ms"],
+            probe_fraction=c["sender.optimal.probe_fraction"],
+        ),
+        acp=dict(
+            step_backlog=c["sender.acp.step_backlog"],
+            objective=c["sender.acp.objective"],
+            min_epoch_ms=c["sender.acp.min_epoch_ms"],
+        ),
+    )
+
+
 def controller_node(c: Config, start_ns: int) -> ControllerNode:
     return ControllerNode(
         **_common(c),
@@ -141,11 +168,12 @@ def controller_node(c: Config, start_ns: int) -> ControllerNode:
         ),
         strategy=strategy(c),
         start_ns=start_ns,
+        echo_status=c["status_sender.strategy"] != "fixed",
     )
 
 
 def robot_node(c: Config, start_ns: int) -> RobotNode:
-    return RobotNode(**_common(c), start_ns=start_ns)
+    return RobotNode(**_common(c), start_ns=start_ns, status_strategy=status_strategy(c))
 
 
 def world(c: Config, rng: np.random.Generator, start_ns: int = 0) -> World:
@@ -203,6 +231,7 @@ def check(c: Config) -> None:
         ("slip.prior_mean_mm_s", lambda: _table(c, "prior")),
         ("slip.world_mean_mm_s", lambda: world(c, streams["world"])),
         ("sender.strategy", lambda: strategy(c)),
+        ("status_sender.strategy", lambda: status_strategy(c)),
         *((f"clocks.{n}.offset_s", partial(clock_start, n)) for n in ("camera", "controller", "robot")),
         ("camera.fps", lambda: camera_node(c, start_ns["camera"], streams["camera"])),
         ("controller.delay_predictor", lambda: controller_node(c, start_ns["controller"])),

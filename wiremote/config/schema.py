@@ -351,6 +351,24 @@ SCHEMA: dict[str, Key] = {
     ),
     "sender.acp.objective": Key("age", choice("age", "peak"), "ACP minimises average age or period+delay"),
     "sender.acp.min_epoch_ms": Key(100.0, number(1, MAX_PERIOD_MS), "shortest ACP control epoch (ms)"),
+    "status_sender.strategy": Key(
+        "fixed",
+        choice("fixed", "optimal", "acp"),
+        "send strategy of the robot's status stream (tuned by sender.optimal.*, sender.acp.*)",
+    ),
+    "status_sender.period_ms": Key(
+        0.0,
+        number(0, 10000),
+        "period of fixed (0: with every robot tick); starting period of optimal and acp (0: the tick)",
+    ),
+    "status_sender.min_period_ms": Key(
+        1.0, number(0.1, 1000), "optimal/acp: shortest status period (ms), at most the longest"
+    ),
+    "status_sender.max_period_ms": Key(
+        50.0,
+        number(0.1, 1000),
+        "optimal/acp: longest status period (ms), at most half robot.command_timeout_ms",
+    ),
     "links.camera_controller": Key("delay 133ms", link_profile, "camera → controller (wired LAN)"),
     "links.controller_camera": Key("", optional_link_profile, _reverse_help("camera_controller")),
     "links.controller_robot": Key("delay 3ms 1ms order fifo", link_profile, "controller → robot (wireless)"),
@@ -560,6 +578,33 @@ def _check_consistency(v: dict[str, Any]) -> None:
                 f"expected at most half robot.command_timeout_ms ({watchdog_ms / 2:g}) for strategy "
                 f"{v['sender.strategy']}, got {high:g}",
             )
+    _check_status_sender(v)
+
+
+def _check_status_sender(v: dict) -> None:
+    """The status carries the robot's applied commands and the stage stream's echoes, and
+    answers nothing else: its longest period (the fixed one, or optimal/acp's longest) is
+    at most half robot.command_timeout_ms, so the controller hears from the robot at least
+    twice per watchdog timeout, lost statuses aside."""
+    strategy = v["status_sender.strategy"]
+    half_ms = v["robot.command_timeout_ms"] / 2
+    if v["status_sender.period_ms"] > half_ms:
+        raise ConfigError(
+            "status_sender.period_ms", f"expected at most half robot.command_timeout_ms ({half_ms:g})"
+        )
+    if strategy == "fixed":
+        return
+    low, high = v["status_sender.min_period_ms"], v["status_sender.max_period_ms"]
+    if low > high:
+        raise ConfigError(
+            "status_sender.min_period_ms", f"expected at most status_sender.max_period_ms ({high:g})"
+        )
+    if high > half_ms:
+        raise ConfigError(
+            "status_sender.max_period_ms",
+            f"expected at most half robot.command_timeout_ms ({half_ms:g}) for strategy {strategy}, "
+            f"got {high:g}",
+        )
 
 
 def default_toml(config: Config | None = None) -> str:

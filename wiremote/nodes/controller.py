@@ -15,8 +15,9 @@ from wiremote.model.slip import BinnedErrorModel, SlipTable
 from wiremote.model.trajectory import ReferencePath, TargetSelector
 from wiremote.nodes import events as ev
 from wiremote.nodes.cuts import Placement
-from wiremote.nodes.messages import Observation, RobotStatus
+from wiremote.nodes.messages import Observation, RobotStatus, StatusEcho
 from wiremote.nodes.node import (
+    MAX_ECHOES_PER_STATUS,
     DelayPredictor,
     LearnerParams,
     Node,
@@ -46,7 +47,10 @@ class ControllerNode(Node):
         strategy: SendStrategy,
         sync: SyncParams,
         start_ns: int,
+        echo_status: bool = False,
     ):
+        """`echo_status`: tell the robot which statuses arrived (StatusEcho), for the send
+        strategy of its status stream; off when that stream keeps to the robot's tick."""
         self.row = row = placement.row
         super().__init__(sync, row.controller_syncs_with, start_ns)
         self.placement = placement
@@ -80,6 +84,8 @@ class ControllerNode(Node):
         self._newest_obs_seq = -1
         self._learn_queue: deque[tuple[int, Pose]] = deque()
         self._stream_due_ns: int | None = None
+        self.echo_status = echo_status
+        self._status_echoes: list[tuple[int, int]] = []  # (status seq, one-way delay) not yet echoed
 
     def next_timer_ns(self) -> int | None:
         """The next sync request or stage message, whichever is first (own clock, ns)."""
@@ -135,6 +141,10 @@ class ControllerNode(Node):
         clock = self.peer_clocks["robot"]
         if not clock.synced:
             return
+        if self.echo_status:
+            self._status_echoes.append((status.seq, max(0, now_ns - clock.to_local(status.sent_ns))))
+            if len(self._status_echoes) >= MAX_ECHOES_PER_STATUS:
+                self._send_status_echo(now_ns)
         # Without feedback the controller keeps its own log of the commands it sent,
         # which it has only when it runs step 5; otherwise it learns them from the robot.
         feedback = self.delay_predictor.feedback or not self._commands
@@ -225,3 +235,12 @@ class ControllerNode(Node):
         self._outgoing.append(("robot", message))
         self._events.append(ev.StageSent(now_ns, seq, self.cut))
         self.strategy.on_sent(seq, now_ns)
+        if self._status_echoes:
+            self._send_status_echo(now_ns)
+
+    def _send_status_echo(self, now_ns: int) -> None:
+        """The statuses received since the last echo, and their delays, back to the robot."""
+        seqs = tuple(seq for seq, _ in self._status_echoes)
+        delays = tuple(d for _, d in self._status_echoes)
+        self._status_echoes.clear()
+        self._outgoing.append(("robot", StatusEcho(self._next_seq("status_echo"), now_ns, seqs, delays)))

@@ -32,6 +32,7 @@ __all__ = [
     "RobotStatus",
     "StageMessage",
     "Stamped",
+    "StatusEcho",
     "SyncReply",
     "SyncRequest",
     "TargetedPose",
@@ -279,6 +280,18 @@ class RobotStatus:
     echo_received_ns: tuple[int, ...]
 
 
+@dataclass(frozen=True, slots=True)
+class StatusEcho:
+    """Controller → robot, only when the robot's status stream has an adaptive strategy:
+    which statuses arrived and their one-way delay (the controller's clock-synchronised
+    estimate, at least 0), so the robot's strategy sees what the controller saw."""
+
+    seq: int
+    sent_ns: int
+    echo_seqs: tuple[int, ...]
+    echo_delay_ns: tuple[int, ...]
+
+
 # --- clock synchronisation, any pair ------------------------------------------------
 
 
@@ -302,4 +315,4 @@ class SyncReply:
 
 
 # Any message that crosses a link (the codec's streams).
-Message: TypeAlias = Observation | StageMessage | RobotStatus | SyncRequest | SyncReply
+Message: TypeAlias = Observation | StageMessage | RobotStatus | StatusEcho | SyncRequest | SyncReply

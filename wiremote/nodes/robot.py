@@ -26,6 +26,7 @@ from wiremote.nodes.messages import (
     CarriesWheels,
     RobotStatus,
     StageMessage,
+    StatusEcho,
 )
 from wiremote.nodes.node import (
     MAX_ECHOES_PER_STATUS,
@@ -35,6 +36,7 @@ from wiremote.nodes.node import (
     SyncParams,
 )
 from wiremote.nodes.pipeline import CommandHistory, PoseEstimator, Predictor, SlipLearner
+from wiremote.nodes.strategies import SendStrategy
 
 __all__ = ["RobotNode"]
 
@@ -61,7 +63,10 @@ class RobotNode(Node):
         sync: SyncParams,
         start_ns: int,
         status_history: int = 8,
+        status_strategy: SendStrategy | None = None,
     ):
+        """`status_strategy`: when the status leaves (the controller echoes it back with
+        StatusEcho); None: with every tick, carrying that tick's echoes."""
         self.row = row = placement.row
         super().__init__(sync, row.robot_syncs_with, start_ns)
         self.placement = placement
@@ -97,11 +102,18 @@ class RobotNode(Node):
         # When the stage message carries the observation: (capture in our clock, pose).
         self._estimate: tuple[int, Pose] | None = None
         self._echoes: list[tuple[int, int]] = []  # (seq, received) since the last status
+        self.status_strategy = status_strategy
+        self._status_due_ns: int | None = None
 
     def next_timer_ns(self) -> int:
         """The next tick or sync request, whichever is first (own clock, ns)."""
         due = super().next_timer_ns()
-        return self._tick_due_ns if due is None else min(due, self._tick_due_ns)
+        due = self._tick_due_ns if due is None else min(due, self._tick_due_ns)
+        if self.status_strategy is not None:
+            if self._status_due_ns is None:
+                self._status_due_ns = self.status_strategy.next_send_ns(self._tick_due_ns)
+            due = min(due, self._status_due_ns)
+        return due
 
     def tick_due(self, now_ns: int) -> bool:
         """Whether a tick is due at now_ns, so the driver advances the world first."""
@@ -110,6 +122,13 @@ class RobotNode(Node):
     def handle_message(self, peer: str, message: object, now_ns: int) -> None:
         """The controller's stage messages of this cut, clock synchronisation; else refused."""
         if self._handle_sync(peer, message, now_ns):
+            return
+        if type(message) is StatusEcho and peer == "controller" and self.status_strategy is not None:
+            for seq, delay_ns in zip(message.echo_seqs, message.echo_delay_ns, strict=False):
+                self.status_strategy.on_echo(seq, delay_ns, now_ns)
+            self._status_due_ns = self.status_strategy.next_send_ns(now_ns)
+            if len(self._echoes) >= MAX_ECHOES_PER_STATUS:
+                self._status_due_ns = now_ns
             return
         if type(message) is not self.stage_type or peer != "controller":
             self._reject(now_ns, "unexpected", f"{type(message).__name__} from {peer}")
@@ -157,6 +176,9 @@ class RobotNode(Node):
     def _echo(self, seq: int, received_ns: int) -> None:
         if len(self._echoes) < MAX_ECHOES_PER_STATUS:  # beyond that the stream is far too fast
             self._echoes.append((seq, received_ns))
+        if self.status_strategy is not None and len(self._echoes) >= MAX_ECHOES_PER_STATUS:
+            # A slow status stream must not lose echoes of a fast stage stream: a full list leaves now.
+            self._status_due_ns = received_ns
 
     def peer_restarted(self, peer: str, now_ns: int) -> None:
         """As Node's, and the controller's stream ordering starts again."""
@@ -169,6 +191,8 @@ class RobotNode(Node):
         self._run_sync(now_ns)
         if now_ns >= self._tick_due_ns:
             self._tick(now_ns)
+        if self._status_due_ns is not None and now_ns >= self._status_due_ns:
+            self._send_status(now_ns)
 
     def _tick(self, now_ns: int) -> None:
         lateness = now_ns - self._tick_due_ns
@@ -191,11 +215,19 @@ class RobotNode(Node):
             self._applied.append(AppliedCommand(source, now_ns, *wheels))
             self._events.append(ev.CommandApplied(now_ns, source, *wheels))
         self._events.append(ev.Tick(now_ns, lateness, *self.wheels))
+        if self.status_strategy is None:
+            self._send_status(now_ns)
+
+    def _send_status(self, now_ns: int) -> None:
+        """The status: the recent command changes and the echoes since the previous one."""
         echo_seqs = tuple(seq for seq, _ in self._echoes)
         echo_received = tuple(t for _, t in self._echoes)
         self._echoes.clear()
         status = RobotStatus(self._next_seq("status"), now_ns, tuple(self._applied), echo_seqs, echo_received)
         self._outgoing.append(("controller", status))
+        if self.status_strategy is not None:
+            self.status_strategy.on_sent(status.seq, now_ns)
+            self._status_due_ns = self.status_strategy.next_send_ns(now_ns)
 
     def _decide(self, now_ns: int) -> tuple[tuple[float, float], int]:
         """Steps k+1..5 on the newest stage message: the wheel speeds and the seq they come from."""

@@ -61,6 +61,7 @@ from wiremote.nodes.messages import (
     PredictedPose,
     RelayedObservation,
     RobotStatus,
+    StatusEcho,
     SyncReply,
     SyncRequest,
     TargetedPose,
@@ -118,6 +119,7 @@ STREAMS: Final[dict[str, type[Message]]] = {
     "targeted_pose": TargetedPose,
     "wheel_command": WheelCommand,
     "status": RobotStatus,
+    "status_echo": StatusEcho,
     "sync_request": SyncRequest,
     "sync_reply": SyncReply,
 }
