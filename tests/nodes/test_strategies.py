@@ -432,3 +432,40 @@ def test_status_stream_strategies_on_a_queueing_reverse_link(name):
     # Pinned (seed 7, 20 s, from the 10 ms tick; D/M/1 optimum of S = 4 ms: 12.59 ms).
     pinned = {"optimal": 13.791111964252552, "acp": 15.599433143652561}
     assert got["status"]["mean_peak_age_ms"] == pinned[name]
+
+
+# The same table in the whole simulator (60 s, default seed; echoes ride the robot's
+# status over "delay 3ms 1ms order fifo"; the stage link's queue also carries the
+# controller's clock-sync requests). True mean peak age of streams.stage over the
+# whole run, pinned exactly; a shortfall against TARGETS is an xfail naming it.
+# Measured: none meets its bound yet (the optimiser 31%, 9.7%, 10% above; ACP 17%, 26%,
+# 27%). The start-up search is inside the figure; why the optimiser does worse here than
+# in the pure loop on the 2-message buffer (20.41 ms there) is not yet analysed.
+SIM_PINNED_PEAK_MS = {
+    ("optimal", "service const 10ms limit 2"): 26.217,
+    ("optimal", "service exp 10ms limit 5"): 34.426,
+    ("optimal", "service exp 10ms"): 34.599,
+    ("acp", "service const 10ms limit 2"): 23.329,
+    ("acp", "service exp 10ms limit 5"): 39.638,
+    ("acp", "service exp 10ms"): 39.885,
+}
+
+
+@pytest.mark.parametrize(("name", "profile"), list(SIM_PINNED_PEAK_MS))
+def test_true_peak_age_in_the_simulator(name, profile):
+    c = resolve(
+        overrides=[
+            f"sender.strategy={name}",
+            f"links.controller_robot={profile}",
+            "links.robot_controller=delay 3ms 1ms order fifo",
+        ],
+        duration_s=60.0,
+    )
+    stage = sim_summary(simulate(c, keep_events=False))["streams"]["stage"]
+    peak_ms = stage["mean_peak_age_ms"]
+    assert round(peak_ms, 3) == SIM_PINNED_PEAK_MS[(name, profile)]
+    target_ms, rel = TARGETS[profile]
+    if abs(peak_ms / target_ms - 1) > rel:
+        pytest.xfail(
+            f"{name} on {profile} (simulator): {peak_ms:.2f} ms, more than {rel:.0%} from {target_ms} ms"
+        )
