@@ -33,6 +33,7 @@ from wiremote.nodes.messages import (
     PredictedPose,
     RelayedObservation,
     RobotStatus,
+    StatusEcho,
     SyncReply,
     SyncRequest,
     TargetedPose,
@@ -76,6 +77,7 @@ VALID = [
         (AppliedCommand(-1, 2_700_000_000, 0.0, 0.0), AppliedCommand(12, 2_990_000_000, 250.5, 271.0)),
         (12, 13), (2_985_000_000, 2_995_000_000))),
     ("status_first", "robot", "controller", RobotStatus(0, 1_000_000_000, (), (), ())),
+    ("status_echo", "controller", "robot", StatusEcho(40, 2_050_000_000, (299, 300), (3_100_000, 2_900_000))),
     # A controller whose clock reads negative (clocks.controller.offset_s = -10): times are int64.
     ("sync_request", "controller", "robot", SyncRequest(3, -7_950_000_000)),
     ("sync_reply", "robot", "controller", SyncReply(2, 3_100_000_500, 3, -7_950_000_000, 3_100_000_500)),

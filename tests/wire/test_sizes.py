@@ -18,6 +18,7 @@ from wiremote.nodes.messages import (
     PredictedPose,
     RelayedObservation,
     RobotStatus,
+    StatusEcho,
     SyncReply,
     SyncRequest,
     TargetedPose,
@@ -74,6 +75,8 @@ EXAMPLES = [
     # Many echoes and applied commands: array16 headers past 15 items.
     ("robot", RobotStatus(7, T, applied(p.MAX_APPLIED), tuple(range(p.MAX_ECHOES)), (T,) * p.MAX_ECHOES)),
     ("robot", RobotStatus(7, T, applied(20, 2**40), tuple(range(2**33, 2**33 + 20)), tuple(range(20)))),
+    ("controller", StatusEcho(0, T, (), ())),
+    ("controller", StatusEcho(41, T, tuple(range(16)), (3_000_000,) * 16)),
     ("camera", SyncRequest(0, 0)),
     ("controller", SyncRequest(40, T)),
     ("robot", SyncReply(3, T, 2, T - 1, T + 5)),

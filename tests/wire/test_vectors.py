@@ -37,6 +37,7 @@ PAYLOAD = {
     "targeted_pose": ["act_ns", *POSE, "target_x_mm", "target_y_mm", *SLIP],
     "wheel_command": ["left_mm_s", "right_mm_s"],
     "status": ["applied", "echo_seqs", "echo_received_ns"],
+    "status_echo": ["echo_seqs", "echo_delay_ns"],
     "sync_request": [],
     "sync_reply": ["request_seq", "request_sent_ns", "request_received_ns"],
 }
