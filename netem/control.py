@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 MAX_CONNECTIONS = 64  # served at once; more are closed without a reply
 
+
 def is_loopback(host: str) -> bool:
     """Whether `host` names this machine only (127/8, ::1, localhost): no token needed there."""
     if host.lower() == "localhost":
@@ -240,5 +241,3 @@ def _json_field(body: bytes, name: str) -> str:
         raise HttpError(400, f'body must be a JSON object with a string "{name}"')
     value: str = document[name]
     return value
-
-

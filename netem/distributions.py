@@ -196,9 +196,7 @@ class Empirical(Shape):
         return (self.name, self.source, len(self.sorted_z), self.mean_ms, self.sd_ms)
 
 
-def empirical_from_samples(
-    samples_ms: Sequence[float] | NDArray[np.float64], source: str = ""
-) -> Empirical:
+def empirical_from_samples(samples_ms: Sequence[float] | NDArray[np.float64], source: str = "") -> Empirical:
     """Build an empirical shape from measured delays (ms), standardised as netem's
     maketable does. Use `delay {shape.mean_ms}ms {shape.sd_ms}ms` to reproduce the
     samples' own scale, or any other mean/sd to reuse only their shape."""

@@ -8,8 +8,9 @@ Prometheus conventions: base units (seconds), `_total` counters, a histogram in 
     wiremote_proxy_datagrams_total{proxy,direction,outcome}
         outcome: forwarded (copies sent, duplicates included), duplicated, corrupted,
         reordered, and each drop reason: lost (the profile's loss), dropped_limit (queue
-        limit), socket_overflow (send buffer full), and dropped_<reason> for the others
-        (oversize, send_error, upstream_unreachable, ...). They are not exclusive: a
+        limit), socket_overflow (dropped by the kernel at the proxy's full receive
+        queue, before the proxy could read them), and dropped_<reason> for the others
+        (oversize, send_buffer_full, send_error, upstream_unreachable, ...). They are not exclusive: a
         duplicated or corrupted copy is also forwarded.
     wiremote_proxy_delay_seconds{proxy,direction}     histogram of the realised delay
     wiremote_proxy_queue_depth{proxy,direction}       copies scheduled and not yet sent
@@ -44,7 +45,7 @@ MISSING = "prometheus-client is not installed (pip install 'wiremote[metrics]')"
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"  # Prometheus's text exposition format
 
 # Drop reasons under the names the outcome label gives them; the others become dropped_<reason>.
-OUTCOME_OF_DROP = {"loss": "lost", "limit": "dropped_limit", "send_buffer_full": "socket_overflow"}
+OUTCOME_OF_DROP = {"loss": "lost", "limit": "dropped_limit", "socket_overflow": "socket_overflow"}
 
 
 def available() -> bool:

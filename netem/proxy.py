@@ -13,6 +13,19 @@ reads datagrams, asks the model when each copy leaves, and hands the copies to
 the `ReleaseScheduler` thread, which sends them with the sockets' own `sendto`
 at the due time (see netem.scheduler for why not asyncio timers).
 
+Reading: each socket has a read callback (`loop.add_reader`) that drains it
+with `recvmsg_into` into one preallocated buffer, up to `READ_BATCH` datagrams
+per wake-up, so a burst costs one loop iteration rather than one per datagram.
+A datagram's arrival time is the kernel's receive timestamp (`SO_TIMESTAMPNS`),
+not the moment the loop got round to reading it: time spent in the socket's
+receive queue counts as delay the proxy added, as a receiver on the wire sees
+it. The kernel stamps CLOCK_REALTIME; `KernelClock` converts to the monotonic
+clock the model and the scheduler use. Datagrams the kernel dropped at a full
+receive queue are counted from the `SO_RXQ_OVFL` counter (and, at each
+`/stats`, from /proc/net/udp) under the drop reason `socket_overflow`. Where
+an option is missing, arrival falls back to the loop's read time and the
+overflow count to what /proc shows; `/stats` says which (`rx_timestamps`).
+
 Bad input from the network never raises out of `datagram_received`: oversize
 datagrams, send errors and ICMP errors are dropped, counted by reason in the
 direction's statistics, and logged (rate-limited, one line, no traceback). A new
@@ -23,9 +36,13 @@ node always gets in.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
+import dataclasses
 import logging
+import os
 import socket
+import struct
 import sys
 import threading
 import time
@@ -47,18 +64,138 @@ Sockaddr = tuple[Any, ...]
 
 # The largest UDP payload over IPv4 (65535 − 8 UDP − 20 IP header bytes).
 MAX_UDP_PAYLOAD_BYTES = 65507
-SOCKET_BUFFER_BYTES = 4 << 20
+# Large enough to ride out a stall of the host of tens of ms at tens of kpps.
+SOCKET_BUFFER_BYTES = 16 << 20
 
 # Fixed histogram bin edges of the realised delay (release − arrival), in ms;
 # the last bin is open-ended.
 DELAY_BIN_EDGES_MS = (0, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
 # Percentiles are computed over the most recent samples only, to bound memory.
 RECENT_SAMPLES = 1 << 16
+EMPTY_PROFILE = parse_profile("")
+# Datagrams read per wake-up of a socket's read callback before the loop runs other work.
+READ_BATCH = 256
+
+# Linux's socket option numbers (asm-generic; the same on x86, arm, riscv), which the
+# socket module does not export: the receive timestamp as a timespec of CLOCK_REALTIME,
+# and the counter of datagrams dropped at the socket since it was opened.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_TIMESPEC = struct.Struct("@ll")  # SO_TIMESTAMPNS(_OLD): two native longs
+_U32 = struct.Struct("=I")
+ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+# How often the realtime-to-monotonic offset is measured again (a step of the wall
+# clock is then wrong for at most this long), and the change that counts as a step.
+CLOCK_RESAMPLE_NS = 100_000_000
+CLOCK_STEP_NS = 1_000_000
 
 
 def clock_ns() -> int:
     """The proxy's one clock: monotonic, integer nanoseconds (the model's `now_ns`)."""
     return time.monotonic_ns()
+
+
+def is_passthrough(profile: Profile) -> bool:
+    """Whether `profile` leaves every datagram as it is, at once (a queue limit alone changes nothing)."""
+    return dataclasses.replace(profile, seed=None, limit_packets=EMPTY_PROFILE.limit_packets) == EMPTY_PROFILE
+
+
+class KernelClock:
+    """Converts the kernel's receive timestamps (CLOCK_REALTIME) to the proxy's monotonic clock.
+
+    The offset realtime − monotonic is measured by reading the wall clock between two
+    monotonic reads and keeping, of a few tries, the one with the narrowest bracket (so a
+    preemption between the reads does not enter it): it is then known to within half that
+    width, a fraction of a microsecond. NTP slews both clocks alike, so the offset changes
+    only when the wall clock is stepped; it is measured again every `CLOCK_RESAMPLE_NS`,
+    a change of more than `CLOCK_STEP_NS` is counted in `steps`, and a converted time is
+    never later than the moment the datagram was read (which a step forward would cause).
+    """
+
+    def __init__(self) -> None:
+        self.offset_ns = self._measure()
+        self._next_ns = time.monotonic_ns() + CLOCK_RESAMPLE_NS
+        self.resamples = 0
+        self.steps = 0
+        self.bracket_ns = 0  # width of the best bracket last measured
+
+    def _measure(self, tries: int = 5) -> int:
+        best_width, best_offset = None, 0
+        mono, wall = time.monotonic_ns, time.time_ns
+        for _ in range(tries):
+            m0 = mono()
+            r = wall()
+            m1 = mono()
+            width = m1 - m0
+            if best_width is None or width < best_width:
+                best_width, best_offset = width, r - (m0 + m1) // 2
+        self.bracket_ns = best_width or 0
+        return best_offset
+
+    def refresh(self, now_ns: int) -> None:
+        """Measure the offset again if it is due (call once per wake-up, with the read time)."""
+        if now_ns < self._next_ns:
+            return
+        self._next_ns = now_ns + CLOCK_RESAMPLE_NS
+        offset_ns = self._measure()
+        self.resamples += 1
+        if abs(offset_ns - self.offset_ns) > CLOCK_STEP_NS:
+            self.steps += 1
+        self.offset_ns = offset_ns
+
+    def to_monotonic(self, realtime_ns: int, read_ns: int) -> int:
+        """The monotonic time of a kernel timestamp; at most `read_ns`, when it was read."""
+        return min(realtime_ns - self.offset_ns, read_ns)
+
+
+def enable_rx_options(sock: socket.socket) -> tuple[bool, bool]:
+    """Ask for kernel receive timestamps and the drop counter on `sock`: which were granted."""
+    granted = []
+    for option in (SO_TIMESTAMPNS, SO_RXQ_OVFL):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, 1)
+            granted.append(True)
+        except OSError:
+            granted.append(False)
+    return granted[0], granted[1]
+
+
+def proc_socket_drops() -> dict[int, int]:
+    """Datagrams the kernel dropped at each UDP socket, by inode (/proc/net/udp{,6}); {} off Linux."""
+    drops: dict[int, int] = {}
+    for name in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            with open(name) as f:
+                next(f, None)
+                for line in f:
+                    fields = line.split()
+                    if len(fields) >= 13:
+                        drops[int(fields[9])] = int(fields[12])
+        except (OSError, ValueError):
+            continue
+    return drops
+
+
+class _RxSocket:
+    """A socket the proxy reads: its inode and the kernel drop counter last seen on it."""
+
+    __slots__ = ("sock", "inode", "drops_seen", "link")
+
+    def __init__(self, sock: socket.socket, link: Link) -> None:
+        self.sock = sock
+        self.link = link
+        self.drops_seen = 0
+        try:
+            self.inode = os.fstat(sock.fileno()).st_ino
+        except OSError:
+            self.inode = -1
+
+    def saw_drops(self, total: int) -> None:
+        """The kernel's cumulative drop count is `total`: count the new ones as overflow."""
+        new = total - self.drops_seen
+        if new > 0:
+            self.drops_seen = total
+            self.link.count_drop("socket_overflow", new)
 
 
 @dataclass(frozen=True)
@@ -149,13 +286,10 @@ class DirectionStats:
         self._lateness_ms[i] = lateness_ms
         self._samples += 1
         self.delay_sum_ms += delay_ms
-        self._max_lateness_ms = max(self._max_lateness_ms, lateness_ms)
-        # Bins: linear search is fine, the edges are few and most delays land early.
-        b = 0
-        edges = DELAY_BIN_EDGES_MS
-        while b + 1 < len(edges) and delay_ms >= edges[b + 1]:
-            b += 1
-        self.delay_bins[b] += 1
+        if lateness_ms > self._max_lateness_ms:
+            self._max_lateness_ms = lateness_ms
+        # A bin holds [edge, next edge); a negative delay (never expected) goes to the first.
+        self.delay_bins[max(bisect.bisect_right(DELAY_BIN_EDGES_MS, delay_ms) - 1, 0)] += 1
 
     def snapshot(self) -> dict[str, Any]:
         """The counters, the delay histogram and recent delay percentiles (ms), as JSON-ready data."""
@@ -214,6 +348,11 @@ class _Copy:
         self.mapping = mapping
 
 
+# One datagram read for a link: payload, kernel arrival time, the socket it leaves by, the
+# address it goes to (None: that socket is connected), and its client's mapping (up only).
+Arrival = tuple[bytes, int, socket.socket, "Sockaddr | None", "Mapping | None"]
+
+
 class Link:
     """One direction: its profile, its model, its statistics."""
 
@@ -235,6 +374,7 @@ class Link:
         self._profile = profile
         self.server = server  # the shared medium's server, or None for the model's own
         self.model = LinkModel(profile, rng, server)
+        self._passthrough = is_passthrough(profile)
 
     @property
     def profile(self) -> Profile:
@@ -248,6 +388,7 @@ class Link:
         carries its state over (`LinkModel.set_profile`).
         """
         self._profile = profile
+        self._passthrough = is_passthrough(profile)
         if rng is None and hasattr(self.model, "set_profile"):
             self.model.set_profile(profile)
         else:
@@ -255,16 +396,70 @@ class Link:
             self._rng = rng if rng is not None else self._rng
             self.model = LinkModel(profile, self._rng, self.server)
 
-    def count_drop(self, reason: str) -> None:
-        """Count a datagram dropped before the model saw it (oversize, too many clients, ...)."""
+    def count_drop(self, reason: str, n: int = 1) -> None:
+        """Count `n` datagrams dropped before the model saw them (oversize, socket overflow, ...)."""
         with self.stats.lock:
-            self.stats.received += 1
-            self.stats.dropped[reason] += 1
+            self.stats.received += n
+            self.stats.dropped[reason] += n
+
+    def offer_many(self, batch: list[Arrival]) -> None:
+        """The datagrams of one wake-up, in arrival order. Loop thread only."""
+        if self._passthrough and type(self.model) is LinkModel and self.scheduler.idle():
+            self._forward_now(batch)
+            return
+        due: list[tuple[int, _Copy]] = []
+        for data, arrival_ns, sock, addr, mapping in batch:
+            self.offer(data, arrival_ns, sock, addr, mapping, due)
+        if due:
+            self.scheduler.submit_many(due, self._release, self._dropped)
+
+    def _forward_now(self, batch: list[Arrival]) -> None:
+        """The empty profile with nothing queued: each datagram leaves at once, from this thread.
+
+        What the model would say of each (one copy, due on arrival) is known, so the
+        model and the scheduler are skipped and the statistics are taken once per batch.
+        """
+        clock = clock_ns
+        results: list[tuple[int, int] | str] = []  # (arrival_ns, sent_ns), or a drop reason
+        for data, arrival_ns, sock, addr, _mapping in batch:
+            sent_ns = clock()
+            try:
+                if addr is None:
+                    sock.send(data)
+                else:
+                    sock.sendto(data, addr)
+                results.append((arrival_ns, sent_ns))
+            except BlockingIOError:
+                results.append("send_buffer_full")
+            except OSError as exc:
+                results.append("send_error")
+                self.events.warning("send_error", "%s: %s", self.name, exc)
+        stats = self.stats
+        seq = self._arrival_seq
+        self._arrival_seq += len(batch)
+        with stats.lock:
+            stats.received += len(batch)
+            for result in results:
+                if isinstance(result, str):
+                    stats.dropped[result] += 1
+                else:
+                    delay_ms = (result[1] - result[0]) / 1e6
+                    stats.record_sent(seq, delay_ms, delay_ms)
+                seq += 1
 
     def offer(
-        self, data: bytes, now_ns: int, sock: socket.socket, addr: Sockaddr | None, mapping: Mapping | None
+        self,
+        data: bytes,
+        now_ns: int,
+        sock: socket.socket,
+        addr: Sockaddr | None,
+        mapping: Mapping | None,
+        due: list[tuple[int, _Copy]] | None = None,
     ) -> None:
-        """A datagram arrived for this direction at `now_ns`. Loop thread only."""
+        """A datagram arrived for this direction at `now_ns`. Loop thread only.
+
+        Its copies go to the scheduler, or with `due` onto that list for the caller to submit.
+        """
         try:
             verdict = self.model.submit(now_ns, len(data))
             dropped = verdict.dropped
@@ -301,7 +496,10 @@ class Link:
                 self.scheduler.count_error("bad_release", f"{self.name}: {type(exc).__name__}: {exc}")
                 self._dropped(copy, "bad_release")
                 continue
-            self.scheduler.submit(due_ns, self._release, copy, self._dropped)
+            if due is None:
+                self.scheduler.submit(due_ns, self._release, copy, self._dropped)
+            else:
+                due.append((due_ns, copy))
 
     def _dropped(self, copy: _Copy, reason: str) -> None:
         """The scheduler will not release `copy` (a release error): count it as dropped."""
@@ -347,41 +545,8 @@ class Mapping:
         self.sock = sock
         self.last_active_ns = now_ns
         self.pending = 0  # copies in the scheduler that use this mapping's socket
-        self.transport: asyncio.DatagramTransport | None = None
-
-
-class _ListenProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: UdpProxy) -> None:
-        self.proxy = proxy
-
-    def datagram_received(self, data: bytes, addr: Sockaddr) -> None:
-        try:
-            self.proxy.from_client(data, addr)
-        except Exception as exc:  # nothing a peer sends may stop the proxy
-            self.proxy.up.count_drop("internal_error")
-            self.proxy.events.warning(
-                "internal_error", "client datagram from %s: %s: %s", addr, type(exc).__name__, exc
-            )
-
-    def error_received(self, exc: Exception) -> None:
-        self.proxy.events.warning("icmp_error", "listen socket: %s", exc)
-
-
-class _UpstreamProtocol(asyncio.DatagramProtocol):
-    def __init__(self, proxy: UdpProxy, mapping: Mapping) -> None:
-        self.proxy = proxy
-        self.mapping = mapping
-
-    def datagram_received(self, data: bytes, addr: Sockaddr) -> None:
-        try:
-            self.proxy.from_upstream(data, self.mapping)
-        except Exception as exc:
-            self.proxy.down.count_drop("internal_error")
-            self.proxy.events.warning("internal_error", "upstream datagram: %s: %s", type(exc).__name__, exc)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable when the upstream is down: not a datagram, just noted.
-        self.proxy.events.warning("icmp_error", "upstream socket: %s", exc)
+        self.reading = False  # its read callback is registered with the loop
+        self.rx: _RxSocket | None = None
 
 
 class UdpProxy:
@@ -400,8 +565,14 @@ class UdpProxy:
         self.expired_mappings = 0
         self.evicted_mappings = 0  # closed to make room for a new client in a full table
         self.started_ns = clock_ns()
+        self.kernel_clock = KernelClock()
+        self.kernel_timestamps = False  # every socket so far granted SO_TIMESTAMPNS
+        self.kernel_drop_counter = False  # ... and SO_RXQ_OVFL
         self._listen_sock: socket.socket | None = None
-        self._listen_transport: asyncio.DatagramTransport | None = None
+        self._listen_rx: _RxSocket | None = None
+        # One receive buffer for every socket: datagrams are copied out of it at their size.
+        self._rx_buffer = bytearray(min(config.max_datagram_bytes, MAX_UDP_PAYLOAD_BYTES) + 1)
+        self._rx_view = memoryview(self._rx_buffer)
         self._upstream_sockaddr: Sockaddr | None = None
         self._upstream_family: int = socket.AF_INET
         self._expiry_task: asyncio.Task[None] | None = None
@@ -436,11 +607,11 @@ class UdpProxy:
         )
         family, _, _, _, sockaddr = infos[0]
         sock = _udp_socket(family)
+        self.kernel_timestamps, self.kernel_drop_counter = enable_rx_options(sock)
         sock.bind(sockaddr)
         self._listen_sock = sock
-        assert self._loop is not None  # set by start(), before any mapping opens
-        transport, _ = await self._loop.create_datagram_endpoint(lambda: _ListenProtocol(self), sock=sock)
-        self._listen_transport = transport
+        self._listen_rx = _RxSocket(sock, self.up)
+        self._loop.add_reader(sock.fileno(), self._read_listen)
         self.scheduler.start()
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
 
@@ -453,14 +624,93 @@ class UdpProxy:
         self.scheduler.stop()
         for mapping in list(self.mappings.values()):
             self._close_mapping(mapping)
-        if self._listen_transport is not None:
-            self._listen_transport.close()
+        if self._listen_sock is not None and self._listen_sock.fileno() >= 0:
+            if self._loop is not None:
+                self._loop.remove_reader(self._listen_sock.fileno())
+            self._listen_sock.close()
+
+    # -- reading --------------------------------------------------------------
+
+    def _drain(self, rx: _RxSocket) -> list[tuple[bytes, Sockaddr, int]]:
+        """Read up to READ_BATCH datagrams from `rx`: each with its sender and kernel arrival time."""
+        read_ns = clock_ns()
+        kclock = self.kernel_clock
+        kclock.refresh(read_ns)
+        offset_ns = kclock.offset_ns
+        recv = rx.sock.recvmsg_into
+        buffers = [self._rx_view]
+        view = self._rx_view
+        limit = self.config.max_datagram_bytes
+        batch: list[tuple[bytes, Sockaddr, int]] = []
+        for _ in range(READ_BATCH):
+            try:
+                nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                # An ICMP error (port unreachable when the upstream is down) is reported on
+                # the next read: not a datagram, just noted.
+                self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
+                continue
+            arrival_ns = read_ns
+            for _level, kind, cdata in ancdata:
+                if kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(cdata)
+                    arrival_ns = min(sec * 1_000_000_000 + nsec - offset_ns, read_ns)
+                elif kind == SO_RXQ_OVFL and len(cdata) >= _U32.size:
+                    rx.saw_drops(_U32.unpack_from(cdata)[0])
+            if nbytes > limit or flags & socket.MSG_TRUNC:
+                rx.link.count_drop("oversize")
+                self.events.warning("oversize", "more than %d bytes on the %s socket", limit, rx.link.name)
+                continue
+            batch.append((bytes(view[:nbytes]), addr, arrival_ns))
+        return batch
+
+    def _offer_batch(self, link: Link, batch: list[Arrival]) -> None:
+        try:
+            link.offer_many(batch)
+        except Exception as exc:  # nothing a peer sends may stop the proxy
+            link.count_drop("internal_error", len(batch))
+            self.events.warning("internal_error", "%s batch: %s: %s", link.name, type(exc).__name__, exc)
+
+    def _read_listen(self) -> None:
+        assert self._listen_rx is not None  # registered by start()
+        arrivals: list[Arrival] = []
+        for data, addr, arrival_ns in self._drain(self._listen_rx):
+            try:
+                mapping = self.mappings.get(addr)
+                if mapping is None:
+                    if arrivals:  # a new client's socket: what came before goes first
+                        self._offer_batch(self.up, arrivals)
+                        arrivals = []
+                    mapping = self._open_mapping(addr, arrival_ns)
+                    if mapping is None:
+                        continue
+                mapping.last_active_ns = arrival_ns
+                arrivals.append((data, arrival_ns, mapping.sock, None, mapping))
+            except Exception as exc:  # nothing a peer sends may stop the proxy
+                self.up.count_drop("internal_error")
+                self.events.warning(
+                    "internal_error", "client datagram from %s: %s: %s", addr, type(exc).__name__, exc
+                )
+        if arrivals:
+            self._offer_batch(self.up, arrivals)
+
+    def _read_upstream(self, mapping: Mapping, rx: _RxSocket) -> None:
+        assert self._listen_sock is not None  # replies come only once started
+        listen, client = self._listen_sock, mapping.client_addr
+        arrivals: list[Arrival] = [
+            (data, arrival_ns, listen, client, None) for data, _, arrival_ns in self._drain(rx)
+        ]
+        if arrivals:
+            mapping.last_active_ns = arrivals[-1][1]
+            self._offer_batch(self.down, arrivals)
 
     # -- datagrams ------------------------------------------------------------
 
-    def from_client(self, data: bytes, addr: Sockaddr) -> None:
-        """A datagram from a client: through its mapping, into the up direction."""
-        now_ns = clock_ns()
+    def from_client(self, data: bytes, addr: Sockaddr, arrival_ns: int | None = None) -> None:
+        """A datagram from a client (arrived at `arrival_ns`, default now): into the up direction."""
+        now_ns = clock_ns() if arrival_ns is None else arrival_ns
         if len(data) > self.config.max_datagram_bytes:
             self.up.count_drop("oversize")
             self.events.warning("oversize", "%d bytes from %s", len(data), addr)
@@ -473,9 +723,9 @@ class UdpProxy:
         mapping.last_active_ns = now_ns
         self.up.offer(data, now_ns, mapping.sock, None, mapping)
 
-    def from_upstream(self, data: bytes, mapping: Mapping) -> None:
+    def from_upstream(self, data: bytes, mapping: Mapping, arrival_ns: int | None = None) -> None:
         """A reply from the upstream on a mapping's socket: into the down direction, to its client."""
-        now_ns = clock_ns()
+        now_ns = clock_ns() if arrival_ns is None else arrival_ns
         if len(data) > self.config.max_datagram_bytes:
             self.down.count_drop("oversize")
             self.events.warning("oversize", "%d bytes from upstream", len(data))
@@ -504,46 +754,34 @@ class UdpProxy:
         try:
             assert self._upstream_sockaddr is not None  # resolved by start
             sock = _udp_socket(self._upstream_family)
+            stamps, counter = enable_rx_options(sock)
+            self.kernel_timestamps &= stamps
+            self.kernel_drop_counter &= counter
             sock.connect(self._upstream_sockaddr)  # replies from anyone else are refused
         except OSError as exc:
             self.up.count_drop("upstream_unreachable")
             self.events.warning("upstream_unreachable", "%s", exc)
             return None
         mapping = Mapping(addr, sock, now_ns)
+        mapping.rx = _RxSocket(sock, self.down)
         self.mappings[addr] = mapping
-        # The socket sends at once; its reading side is attached asynchronously
-        # (replies wait in the kernel buffer meanwhile).
-        task = asyncio.ensure_future(self._attach_upstream(mapping))
-        task.add_done_callback(self._log_task_error)
-        return mapping
-
-    async def _attach_upstream(self, mapping: Mapping) -> None:
-        if self.mappings.get(mapping.client_addr) is not mapping:
-            return  # evicted before its reading side was attached; the socket is closed
         assert self._loop is not None  # set by start(), before any mapping opens
-        transport, _ = await self._loop.create_datagram_endpoint(
-            lambda: _UpstreamProtocol(self, mapping), sock=mapping.sock
-        )
-        if self.mappings.get(mapping.client_addr) is not mapping:
-            transport.close()  # expired while attaching
-        else:
-            mapping.transport = transport
+        rx = mapping.rx
+        self._loop.add_reader(sock.fileno(), self._read_upstream, mapping, rx)
+        mapping.reading = True
+        return mapping
 
     def _close_mapping(self, mapping: Mapping) -> None:
         self.mappings.pop(mapping.client_addr, None)
-        if mapping.transport is not None:
-            mapping.transport.close()
-        else:
-            mapping.sock.close()
+        if mapping.reading and self._loop is not None and mapping.sock.fileno() >= 0:
+            self._loop.remove_reader(mapping.sock.fileno())
+        mapping.reading = False
+        mapping.sock.close()
 
     def expire_idle(self, now_ns: int) -> int:
         """Close mappings idle longer than the timeout (none with copies still due)."""
         limit_ns = int(self.config.idle_timeout_s * 1e9)
-        idle = [
-            m
-            for m in self.mappings.values()
-            if now_ns - m.last_active_ns > limit_ns and m.pending == 0 and m.transport is not None
-        ]
+        idle = [m for m in self.mappings.values() if now_ns - m.last_active_ns > limit_ns and m.pending == 0]
         for mapping in idle:
             self._close_mapping(mapping)
         self.expired_mappings += len(idle)
@@ -554,10 +792,6 @@ class UdpProxy:
         while True:
             await asyncio.sleep(period_s)
             self.expire_idle(clock_ns())
-
-    def _log_task_error(self, task: asyncio.Task[None]) -> None:
-        if not task.cancelled() and task.exception() is not None:
-            self.events.warning("task_error", "attaching a mapping failed: %r", task.exception())
 
     # -- control --------------------------------------------------------------
 
@@ -578,9 +812,33 @@ class UdpProxy:
                 link.stats.reset()
                 link.stats.queue_depth = queued  # copies still due are still queued
 
+    def sync_socket_drops(self) -> None:
+        """Count drops the kernel made at the sockets since their last datagram (/proc/net/udp).
+
+        The `SO_RXQ_OVFL` counter rides on the next datagram read, so drops at the end of a
+        burst would wait for one; /proc shows them at once.
+        """
+        drops = proc_socket_drops()
+        if not drops:
+            return
+        sockets = [self._listen_rx] + [m.rx for m in self.mappings.values()]
+        for rx in sockets:
+            if rx is not None and rx.inode in drops:
+                rx.saw_drops(drops[rx.inode])
+
     def stats(self) -> dict[str, Any]:
         """Uptime, mappings and both directions' statistics, as JSON-ready data."""
+        self.sync_socket_drops()
+        kclock = self.kernel_clock
         return {
+            "rx_timestamps": "kernel" if self.kernel_timestamps else "event_loop",
+            "rx_drop_counter": "kernel" if self.kernel_drop_counter else "proc",
+            "clock_offset": {
+                "realtime_minus_monotonic_ns": kclock.offset_ns,
+                "bracket_ns": kclock.bracket_ns,
+                "resamples": kclock.resamples,
+                "steps": kclock.steps,
+            },
             "uptime_s": round((clock_ns() - self.started_ns) / 1e9, 3),
             "mappings": len(self.mappings),
             "expired_mappings": self.expired_mappings,
@@ -600,7 +858,12 @@ class UdpProxy:
 def _udp_socket(family: int) -> socket.socket:
     sock = socket.socket(family, socket.SOCK_DGRAM)
     sock.setblocking(False)
-    for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-        with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, option, SOCKET_BUFFER_BYTES)
+    # The *FORCE options pass net.core.[rw]mem_max (privileged); else the plain ones, capped.
+    for forced, option in ((getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF),
+                           (getattr(socket, "SO_SNDBUFFORCE", 32), socket.SO_SNDBUF)):  # fmt: skip
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, forced, SOCKET_BUFFER_BYTES)
+        except OSError:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, option, SOCKET_BUFFER_BYTES)
     return sock

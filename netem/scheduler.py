@@ -85,6 +85,16 @@ def lower_timer_slack() -> bool:
         return False
 
 
+def _as_due_ns(due_ns: Any) -> int | None:
+    """`due_ns` as an integer of ns, or None when it is not a finite number."""
+    try:
+        if isinstance(due_ns, float):
+            return int(due_ns) if math.isfinite(due_ns) else None
+        return operator.index(due_ns)
+    except TypeError:
+        return None
+
+
 class ReleaseScheduler:
     """Runs `release(payload, due_ns)` at `due_ns` (time.monotonic_ns) from its own thread."""
 
@@ -95,6 +105,7 @@ class ReleaseScheduler:
         self._tie = itertools.count()
         self._cond = threading.Condition(threading.Lock())
         self._running = False
+        self._releasing = False  # the thread has popped entries it has not finished releasing
         self._thread: threading.Thread | None = None
         self.errors_by_reason: Counter[str] = Counter()  # packets lost to errors, by reason
         self._errors_lock = threading.Lock()
@@ -153,33 +164,45 @@ class ReleaseScheduler:
         with self._cond:
             return len(self._heap)
 
+    def idle(self) -> bool:
+        """Nothing is queued or being released: a packet sent now by the caller keeps the order.
+
+        Read without the lock (a racy read errs only towards "not idle" for the one caller
+        that submits, which is the thread asking).
+        """
+        return not self._heap and not self._releasing
+
     # -- submission (any thread) -----------------------------------------------
 
     def submit(self, due_ns: int, release: ReleaseFn, payload: Any, on_drop: DropFn | None = None) -> None:
         """Release `payload` at `due_ns`; a due time that cannot be met drops it (`on_drop`)."""
-        due: int | None
-        try:
-            if isinstance(due_ns, float):
-                due = int(due_ns) if math.isfinite(due_ns) else None
+        self.submit_many([(due_ns, payload)], release, on_drop)
+
+    def submit_many(
+        self, entries: list[tuple[int, Any]], release: ReleaseFn, on_drop: DropFn | None = None
+    ) -> None:
+        """`submit` each `(due_ns, payload)` in order, under one acquisition of the lock."""
+        checked: list[tuple[int, Any]] = []
+        for due_ns, payload in entries:
+            due = _as_due_ns(due_ns)
+            if due is None:
+                self._drop(payload, on_drop, "bad_due_time", "not a finite integer of ns")
             else:
-                due = operator.index(due_ns)
-        except TypeError:
-            due = None
-        if due is None:
-            self._drop(payload, on_drop, "bad_due_time", "not a finite integer of ns")
+                checked.append((due, payload))
+        if not checked:
             return
-        due_ns = due
         with self._cond:
             heap = self._heap
+            head_ns = heap[0][0] if heap else None
             now_ns = self.clock()
-            if due_ns - now_ns > MAX_DUE_AHEAD_NS:
-                self._drop(payload, on_drop, "due_too_far", f"{(due_ns - now_ns) / 1e9:.3g} s ahead")
-                return
-            if (not heap or heap[0][0] > due_ns) and due_ns <= now_ns:
-                self._call(release, payload, due_ns, on_drop)
-                return
-            heapq.heappush(heap, (due_ns, next(self._tie), release, payload, on_drop))
-            if heap[0][0] == due_ns:
+            for due_ns, payload in checked:
+                if due_ns - now_ns > MAX_DUE_AHEAD_NS:
+                    self._drop(payload, on_drop, "due_too_far", f"{(due_ns - now_ns) / 1e9:.3g} s ahead")
+                elif (not heap or heap[0][0] > due_ns) and due_ns <= now_ns:
+                    self._call(release, payload, due_ns, on_drop)
+                else:
+                    heapq.heappush(heap, (due_ns, next(self._tie), release, payload, on_drop))
+            if heap and (head_ns is None or heap[0][0] < head_ns):
                 self._cond.notify()  # a new earliest deadline: re-plan the sleep
 
     # -- release thread ----------------------------------------------------------
@@ -249,8 +272,12 @@ class ReleaseScheduler:
                         cond.acquire()
                     continue
                 now_ns = clock()
-                while heap and heap[0][0] <= now_ns:
-                    entry_due_ns, _, release, payload, on_drop = heapq.heappop(heap)
-                    self._call(release, payload, entry_due_ns, on_drop)
+                self._releasing = True
+                try:
+                    while heap and heap[0][0] <= now_ns:
+                        entry_due_ns, _, release, payload, on_drop = heapq.heappop(heap)
+                        self._call(release, payload, entry_due_ns, on_drop)
+                finally:
+                    self._releasing = False
         finally:
             cond.release()
