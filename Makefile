@@ -33,7 +33,16 @@ soak: $(STAMP)
 fuzz: $(STAMP)
 	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/fuzz tests/netem/test_profile.py tests/wire/test_codec.py
 
+# The proxy's benchmark uses tcpdump, iperf3 and socat: installed where we may (root with
+# apt-get), otherwise said once; its rows for a missing tool say so and the rest still run.
+BENCH_TOOLS = tcpdump iperf3 socat
+
 bench: $(STAMP)
+	@missing=$$(for t in $(BENCH_TOOLS); do command -v $$t >/dev/null || echo $$t; done); \
+	if [ -n "$$missing" ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null || true; \
+	fi; \
+	for t in $(BENCH_TOOLS); do command -v $$t >/dev/null || echo "bench: $$t not installed (apt-get install $$t): its rows are skipped"; done
 	$(BIN)/python bench/run_all.py
 
 # Style, the layers' import contracts (pyproject [tool.importlinter]) and the types.

@@ -1,8 +1,16 @@
-"""Benchmark of the UDP impairment proxy: release lateness, added latency, rate, CPU.
+"""Benchmark of the UDP impairment proxy: what a receiver on the wire sees, rate, CPU.
 
-Runs the proxy as its own process (`python -m netem`) on loopback and reads its
-lateness figures (actual send − scheduled, taken by the release thread) from
-the control API. Prints one Markdown section on stdout. Bounded: about a minute.
+Runs the proxy as its own process (`python -m netem`) on loopback. Every timing is
+shown beside a baseline measured in the same run, since the 2-core host is shared:
+
+* the machine's floor: how late a bare loop wakes for a deadline (`wait_floor_ms`);
+* delay and added latency from a tcpdump capture on `lo`, datagrams matched by payload
+  (netem/capture.py), beside the proxy's own `/stats` for the same datagrams;
+* throughput of 200-byte datagrams from the project's sender and from iperf3 (UDP; its
+  TCP control channel carried directly by socat, the proxy being UDP only), each beside
+  the same sender's rate straight to the receiver, and the proxy's CPU per packet.
+
+Prints one Markdown section on stdout. Bounded: about two minutes.
 """
 
 from __future__ import annotations
@@ -11,9 +19,9 @@ import contextlib
 import http.client
 import json
 import os
-import random
 import re
 import select
+import shutil
 import socket
 import subprocess
 import sys
@@ -25,20 +33,25 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from netem.measure import MeasureConfig, Prober  # noqa: E402
-from netem.scheduler import ReleaseScheduler  # noqa: E402
+from netem.capture import Capture, match_delays, unavailable_reason, wait_floor_ms  # noqa: E402
 
 LOCALHOST = "127.0.0.1"
-JITTERED = "delay 10ms 5ms"  # release times spread at random: every packet its own deadline
-LATENESS_LIMIT_MS = 0.5
 CLK_TCK = os.sysconf("SC_CLK_TCK")
+SIZE_BYTES = 200
+RATES_HZ = (20_000, 40_000, 60_000, 80_000)
+PROFILES = ("", "delay 5ms")
+LOSS_LIMIT = 0.01
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+SO_SNDBUFFORCE = getattr(socket, "SO_SNDBUFFORCE", 32)
 
 
 class Proxy:
-    def __init__(self, upstream_port: int, up: str, down: str):
-        self.args = [sys.executable, "-m", "netem", "--listen", f"{LOCALHOST}:0",
+    """`python -m netem` on ephemeral loopback ports (or `port`), with its control API."""
+
+    def __init__(self, upstream_port: int, up: str, port: int = 0):
+        self.args = [sys.executable, "-m", "netem", "--listen", f"{LOCALHOST}:{port}",
                      "--upstream", f"{LOCALHOST}:{upstream_port}", "--control", f"{LOCALHOST}:0",
-                     "--netem", up, "--netem-down", down]  # fmt: skip
+                     "--netem", up]  # fmt: skip
 
     def __enter__(self) -> Proxy:
         self.proc = subprocess.Popen(self.args, cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -69,209 +82,258 @@ class Proxy:
         return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
-def udp_socket(buffer_bytes: int = 1 << 22) -> socket.socket:
+def sink_socket() -> socket.socket:
+    """A receiver that is read only after a trial: a queue large enough for all of it."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, 256 << 20)
+    except OSError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 256 << 20)
     sock.bind((LOCALHOST, 0))
-    for option in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-        sock.setsockopt(socket.SOL_SOCKET, option, buffer_bytes)
+    sock.setblocking(False)
     return sock
 
 
-def blast(sock: socket.socket, addr, rate_hz: float, duration_s: float, size: int = 64) -> float:
-    """Send at `rate_hz` in small paced batches; returns the rate achieved."""
-    payload = bytes(size)
-    n = int(rate_hz * duration_s)
+def drain(sock: socket.socket, settle_s: float = 0.5) -> int:
+    """Datagrams waiting on `sock`, read until none has come for `settle_s`."""
+    n, quiet_since = 0, time.monotonic()
+    while time.monotonic() - quiet_since < settle_s:
+        try:
+            sock.recv(65536)
+            n += 1
+            quiet_since = time.monotonic()
+        except BlockingIOError:
+            time.sleep(0.005)
+    return n
+
+
+def blast(addr, rate_hz: float, duration_s: float, payloads: list[bytes] | None = None) -> tuple[int, float]:
+    """The project's sender: paced batches every 0.2 ms; returns (sent, rate achieved)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, SO_SNDBUFFORCE, 64 << 20)
+    n = len(payloads) if payloads is not None else int(rate_hz * duration_s)
+    payload = bytes(SIZE_BYTES)
     period_ns = 1e9 / rate_hz
     start_ns = time.monotonic_ns()
-    sent = 0
-    while sent < n:
+    sent = i = 0
+    while i < n:
         due = min(n, int((time.monotonic_ns() - start_ns) / period_ns) + 1)
-        while sent < due:
+        while i < due:
             with contextlib.suppress(BlockingIOError):
-                sock.sendto(payload, addr)
-            sent += 1
+                sock.sendto(payloads[i] if payloads is not None else payload, addr)
+                sent += 1
+            i += 1
         time.sleep(0.0002)
-    return n / ((time.monotonic_ns() - start_ns) / 1e9)
+    elapsed_s = (time.monotonic_ns() - start_ns) / 1e9
+    sock.close()
+    return sent, n / elapsed_s
 
 
-def lateness_trial(proxy: Proxy, direction: str, rate_hz: float, duration_s: float, links) -> dict:
-    """Offer `rate_hz` to one direction; the proxy's own lateness figures and CPU."""
-    proxy.call("POST", "/reset")
-    sock, addr = links[direction]
-    cpu0 = proxy.cpu_s()
-    achieved = blast(sock, addr, rate_hz, duration_s)
-    time.sleep(0.05)  # the jittered delays drain
-    cpu_s = proxy.cpu_s() - cpu0
-    stats = proxy.call("GET", "/stats")[direction]
-    return {
-        "rate": rate_hz,
-        "achieved": achieved,
-        "received": stats["received"],
-        "sent": stats["sent"],
-        "lateness": stats["lateness_ms"],
-        "cpu_s": cpu_s,
-        "duration_s": duration_s,
-    }
+def throughput(profile: str, rates_hz=RATES_HZ, duration_s: float = 1.0) -> list[dict]:
+    """Each rate straight to a receiver, then through the proxy: delivered, and proxy CPU."""
+    rows = []
+    upstream = sink_socket()
+    with Proxy(upstream.getsockname()[1], profile) as proxy:
+        for rate in rates_hz:
+            direct_sink = sink_socket()
+            sent_d, achieved_d = blast(direct_sink.getsockname(), rate, duration_s)
+            got_d = drain(direct_sink, 0.2)
+            direct_sink.close()
+            cpu0, wall0 = proxy.cpu_s(), time.monotonic()
+            sent_p, achieved_p = blast((LOCALHOST, proxy.port), rate, duration_s)
+            got_p = drain(upstream)
+            cpu_s = proxy.cpu_s() - cpu0
+            busy_s = time.monotonic() - wall0 - 0.5  # less drain()'s quiet wait at the end
+            rows.append({"rate": rate,
+                         "direct_loss": 1 - got_d / max(sent_d, 1), "direct_kpps": achieved_d / 1e3,
+                         "proxy_loss": 1 - got_p / max(sent_p, 1), "proxy_kpps": achieved_p / 1e3,
+                         "cpu_us": cpu_s / max(got_p, 1) * 1e6,
+                         "core_share": cpu_s / max(busy_s, 1e-3)})  # fmt: skip
+    upstream.close()
+    return rows
 
 
-def delivered(trial: dict) -> bool:
-    return trial["sent"] >= 0.99 * int(trial["rate"] * trial["duration_s"])
+def capture_trial(profile: str, count: int = 2000, rate_hz: float = 1000) -> dict:
+    """Delay (ms) as tcpdump sees it and as `/stats` says, for `count` datagrams at `rate_hz`."""
+    upstream = sink_socket()
+    up_port = upstream.getsockname()[1]
+    with Proxy(up_port, profile) as proxy:
+        blast((LOCALHOST, proxy.port), 1000, 0.01)  # the mapping opens before the capture
+        time.sleep(0.2)
+        proxy.call("POST", "/reset")
+        tag = os.urandom(8)
+        payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+        cap = Capture([proxy.port, up_port])
+        with cap:
+            blast((LOCALHOST, proxy.port), rate_hz, 0, payloads)
+            time.sleep(0.3)
+        stats = proxy.call("GET", "/stats")["up"]
+    upstream.close()
+    datagrams = cap.datagrams()
+    cap.close()
+    delays = match_delays(datagrams, proxy.port, up_port)
+    captured = np.array([delays[p] for p in payloads if p in delays]) / 1e6
+    into = sum(1 for d in datagrams if d.dst_port == proxy.port and d.payload[:8] == tag)
+    return {"captured": captured, "stats": stats, "into": into, "out": len(captured)}
 
 
-def precise(trial: dict) -> bool:
-    p99 = trial["lateness"]["p99"]
-    return delivered(trial) and p99 is not None and p99 < LATENESS_LIMIT_MS
+def iperf3_trials(rates_hz=RATES_HZ, duration_s: float = 2.0) -> list[dict]:
+    """iperf3 -u at each rate: straight to its server, then through an empty-profile proxy."""
+    server_port, relay_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
+    server = subprocess.Popen(["iperf3", "-s", "-p", str(server_port)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)  # fmt: skip
+    # The control channel (TCP) straight to the server; the proxy carries the UDP test data.
+    relay = subprocess.Popen(["socat", f"TCP-LISTEN:{relay_port},bind={LOCALHOST},reuseaddr,fork",
+                              f"TCP:{LOCALHOST}:{server_port}"])  # fmt: skip
+    rows = []
+    try:
+        time.sleep(0.5)
+        with Proxy(server_port, "", port=relay_port) as proxy:
+            for rate in rates_hz:
+                row = {"rate": rate}
+                for path, port in (("direct", server_port), ("proxy", relay_port)):
+                    cpu0 = proxy.cpu_s()
+                    out = subprocess.run(["iperf3", "-c", LOCALHOST, "-p", str(port), "-u", "-l",
+                                          str(SIZE_BYTES), "-b", str(rate * SIZE_BYTES * 8), "-t",
+                                          str(duration_s), "-J"], capture_output=True, text=True,
+                                         timeout=30)  # fmt: skip
+                    cpu_s = proxy.cpu_s() - cpu0
+                    try:
+                        end = json.loads(out.stdout)["end"]["sum"]
+                        row[path] = {"loss": end["lost_percent"] / 100, "packets": end["packets"],
+                                     "kpps": end["packets"] / end["seconds"] / 1e3,
+                                     "cpu_us": cpu_s / max(end["packets"], 1) * 1e6}  # fmt: skip
+                    except (ValueError, KeyError):
+                        row[path] = None
+                rows.append(row)
+    finally:
+        for proc in (relay, server):
+            proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(5)
+    return rows
 
 
-def highest_rate(proxy: Proxy, direction: str, links, test, budget_s: float = 15.0):
-    """Double, then bisect, the offered rate while `test(trial)` holds; bounded in time."""
-    deadline = time.monotonic() + budget_s
-    good, bad, best = 0.0, None, None
-    rate = 1000.0
-    while time.monotonic() < deadline and rate <= 160_000:
-        trial = lateness_trial(proxy, direction, rate, 1.0, links)
-        if test(trial):
-            good, best = rate, trial
-        else:
-            bad = rate
-        if bad is None:
-            rate *= 2
-        elif bad - good <= max(1000.0, 0.1 * bad):
-            break
-        else:
-            rate = (good + bad) / 2
-    return good, best
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind((LOCALHOST, 0))
+        return s.getsockname()[1]
 
 
-def scheduler_alone(rate_hz: float = 1000, duration_s: float = 2.0) -> np.ndarray:
-    """The release thread with no sockets and no event loop: the machine's floor."""
-    lateness = []
-    scheduler = ReleaseScheduler()
-    scheduler.start()
-    rng = random.Random(1)
-    n = int(rate_hz * duration_s)
-    start_ns = time.monotonic_ns()
-    for i in range(n):
-        while time.monotonic_ns() < start_ns + i * 1e9 / rate_hz:
-            time.sleep(0.0002)
-        due_ns = time.monotonic_ns() + int(rng.uniform(5e6, 15e6))
-        scheduler.submit(due_ns, lambda _, due: lateness.append(time.monotonic_ns() - due), None)
-    time.sleep(0.03)
-    scheduler.stop()
-    return np.array(lateness) / 1e6
+def fmt(x, digits: int = 3) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
 
 
-def rtt_ms(port: int, rate_hz: float = 1000, duration_s: float = 2.0) -> np.ndarray:
-    result = Prober(MeasureConfig((LOCALHOST, port), rate_hz, duration_s, 64, 0.5)).run()
-    return result.rtt_ns[result.rtt_ns >= 0] / 1e6
-
-
-def fmt(x) -> str:
-    return "—" if x is None else f"{x:.3f}"
+def highest(rows: list[dict], loss_key: str) -> int:
+    ok = [r["rate"] for r in rows if r[loss_key] is not None and r[loss_key] < LOSS_LIMIT]
+    return max(ok, default=0)
 
 
 def main() -> int:
-    rows = []
     t0 = time.monotonic()
-
-    floor = scheduler_alone()
-    rows.append(("release thread alone, no I/O, 1 kpps (machine floor)",
-                 *[fmt(v) for v in np.percentile(floor, [50, 99])], fmt(floor.max()), "—"))  # fmt: skip
-
-    # Lateness and rate: the upstream and the client are sockets that are never read.
-    upstream = udp_socket()
-    client = udp_socket()
-    with Proxy(upstream.getsockname()[1], JITTERED, JITTERED) as proxy:
-        client.sendto(b"hello", (LOCALHOST, proxy.port))
-        ready, _, _ = select.select([upstream], [], [], 5)
-        assert ready, "the proxy forwards nothing"
-        _, mapping_addr = upstream.recvfrom(100)  # the client's upstream-side address
-        links = {"up": (client, (LOCALHOST, proxy.port)), "down": (upstream, mapping_addr)}
-        trials = {}
-        for rate, duration in ((1000, 3.0), (10_000, 2.0)):
-            trials[rate] = trial = lateness_trial(proxy, "up", rate, duration, links)
-            late = trial["lateness"]
-            rows.append((f"release lateness, {rate // 1000} kpps, up, `{JITTERED}`",
-                         fmt(late["p50"]), fmt(late["p99"]), fmt(late["max"]),
-                         f"{trial['sent']}/{int(rate * duration)} sent"))  # fmt: skip
-        best, capacity = {}, {}
-        for direction in ("up", "down"):
-            best[direction] = highest_rate(proxy, direction, links, precise)
-            capacity[direction] = highest_rate(proxy, direction, links, delivered)
-    upstream.close()
-    client.close()
-
-    # Added latency: the echo reached directly, then through an unimpaired proxy.
-    echo = subprocess.Popen(
-        [sys.executable, "-m", "wiremote.cli", "echo", "--listen", f"{LOCALHOST}:0",
-         "--duration", "60"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-        text=True,
-    )  # fmt: skip
-    try:
-        echo_port = int(re.search(r":(\d+)", echo.stdout.readline())[1])
-        direct = rtt_ms(echo_port)
-        with Proxy(echo_port, "", "") as proxy:
-            through = rtt_ms(proxy.port)
-    finally:
-        echo.terminate()
-        echo.wait(10)
-    d50, d99 = np.percentile(direct, [50, 99])
-    p50, p99 = np.percentile(through, [50, 99])
-
-    cpu = trials[10_000]
-    cpu_us_per_packet = cpu["cpu_s"] / cpu["sent"] * 1e6
+    load0 = os.getloadavg()[0]
+    floor = np.array(wait_floor_ms(2000))
+    f50, f99 = np.percentile(floor, [50, 99])
+    why_no_capture = unavailable_reason()
+    captures = {} if why_no_capture else {p: capture_trial(p) for p in ("", "delay 20ms")}
+    floor_after = np.array(wait_floor_ms(2000))
+    g50, g99 = np.percentile(floor_after, [50, 99])
+    rates = {p: throughput(p) for p in PROFILES}
+    have_iperf = shutil.which("iperf3") and shutil.which("socat")
+    iperf = iperf3_trials() if have_iperf else []
     wall_s = time.monotonic() - t0
 
     print("<!-- bench: bench_proxy -->")
     print("## Proxy\n")
-    print("Command: `python bench/bench_proxy.py` (the proxy runs as `python -m netem` on "
-          "loopback; lateness = actual send − scheduled, taken by its release thread and read "
-          f"from its control API). Took {wall_s:.0f} s.\n")  # fmt: skip
-    print("| measure | p50 ms | p99 ms | max ms | note |")
+    print("Command: `python bench/bench_proxy.py` (or `python bench/run_all.py proxy`). "
+          f"Took {wall_s:.0f} s; "
+          f"load average {load0:.2f} at the start (2 cores shared with other work). Every figure beside "
+          "a baseline of the same run.\n")  # fmt: skip
+
+    print("### Delay as a receiver sees it (tcpdump on `lo`, matched by payload)\n")
+    print("`tcpdump -i lo --time-stamp-precision=nano` captures each datagram going into the proxy and "
+          "its copy going out; 2000 datagrams of 64 bytes at 1 kpps per profile. `/stats` is the "
+          "proxy's own figure for the same datagrams (kernel receive timestamp to its `sendto`). "
+          "Floor: a bare loop waiting for 2000 deadlines 1 ms apart (`netem.capture.wait_floor_ms`), "
+          "before and after the captures.\n")  # fmt: skip
+    print("| measure | p50 ms | p99 ms | p99 / floor p99 | note |")
     print("|---|---|---|---|---|")
-    for row in rows:
-        print("| " + " | ".join(row) + " |")
-    print(f"| added latency, empty profile, round trip (two passes) | {p50 - d50:.3f} | "
-          f"{p99 - d99:.3f} | — | direct RTT p50 {d50:.3f} / p99 {d99:.3f}; "
-          f"via proxy {p50:.3f} / {p99:.3f}; 1 kHz probes |")  # fmt: skip
-    print(f"| added latency, empty profile, per pass (half) | {(p50 - d50) / 2:.3f} | "
-          f"{(p99 - d99) / 2:.3f} | — | |")  # fmt: skip
+    print(f"| machine floor (bare loop), before | {fmt(f50)} | {fmt(f99)} | 1 | |")
+    print(f"| machine floor (bare loop), after | {fmt(g50)} | {fmt(g99)} | {g99 / f99:.2f} | |")
+    if why_no_capture:
+        print(f"| capture | — | — | — | not run: {why_no_capture} |")
+    for profile, c in captures.items():
+        name = f"`{profile}`" if profile else "empty profile (added latency)"
+        target = 20.0 if profile else 0.0
+        cap, st = c["captured"], c["stats"]
+        c50, c99 = np.percentile(cap, [50, 99]) if len(cap) else (None, None)
+        counts = (f"captured in {c['into']}, out {c['out']}; /stats received {st['received']}, "
+                  f"sent {st['sent']}, dropped {st['dropped_total']}")  # fmt: skip
+        print(f"| {name}, capture | {fmt(c50)} | {fmt(c99)} | "
+              f"{fmt(None if c99 is None else (c99 - target) / max(f99, g99), 2)} | "
+              f"p50 error {fmt(None if c50 is None else (c50 - target) * 1000, 1)} µs; "
+              f"{counts} |")  # fmt: skip
+        print(f"| {name}, `/stats` | {fmt(st['delay_ms']['p50'])} | {fmt(st['delay_ms']['p99'])} | — | "
+              f"differs from the capture's p50 by "
+              f"{fmt(None if c50 is None else (st['delay_ms']['p50'] - c50) * 1000, 1)} µs |")  # fmt: skip
     print()
-    print("| figure | value |")
-    print("|---|---|")
-    for direction, (rate, trial) in best.items():
-        note = ""
-        if trial is not None:
-            note = (f" (lateness p99 {fmt(trial['lateness']['p99'])} ms, "
-                    f"generator achieved {trial['achieved'] / 1000:.1f} kpps)")  # fmt: skip
-        print(f"| highest rate with lateness p99 < {LATENESS_LIMIT_MS} ms, {direction} | "
-              f"{rate / 1000:.1f} kpps{note} |")  # fmt: skip
-    for direction, (rate, trial) in capacity.items():
-        note = ""
-        if trial is not None:
-            note = f" (lateness p99 {fmt(trial['lateness']['p99'])} ms)"
-        print(f"| highest rate forwarded with ≥ 99% delivered, {direction} | "
-              f"{rate / 1000:.1f} kpps{note} |")  # fmt: skip
-    print(f"| CPU at 10 kpps | {cpu_us_per_packet:.1f} µs per packet = "
-          f"{cpu_us_per_packet / 10:.1f}% of a core per kpps |")  # fmt: skip
+
+    print("### Throughput, 200-byte datagrams\n")
+    print("The project's sender (`blast` in this script: paced batches every 0.2 ms, one socket) at "
+          "each rate for 1 s, first straight to a receiver socket (the baseline), then through the "
+          "proxy; the receivers are read after each trial. Loss = 1 − received / sent. CPU = the "
+          "proxy process's user + system time / datagrams forwarded; core share = that time / the "
+          "trial's wall time: a proxy losing datagrams at a share well below 100% was waiting for "
+          "a CPU that other work held, not out of speed.\n")  # fmt: skip
+    print("| profile | offered kpps | direct: achieved kpps, loss | via proxy: achieved kpps, loss | "
+          "proxy CPU µs/packet | proxy core share |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for profile, rows in rates.items():
+        for r in rows:
+            print(f"| `{profile or 'empty'}` | {r['rate'] / 1000:.0f} | {r['direct_kpps']:.1f}, "
+                  f"{r['direct_loss']:.2%} | {r['proxy_kpps']:.1f}, {r['proxy_loss']:.2%} | "
+                  f"{r['cpu_us']:.1f} | {r['core_share']:.0%} |")  # fmt: skip
     print()
-    late1 = trials[1000]["lateness"]["p99"]
-    goals = [
-        ("lateness p99 ≤ 0.2 ms at 1 kpps", late1 is not None and late1 <= 0.2, f"{fmt(late1)} ms"),
-        ("added latency p50 ≤ 0.1 ms (per pass)", (p50 - d50) / 2 <= 0.1,
-         f"{(p50 - d50) / 2:.3f} ms"),
-        ("≥ 20 kpps per direction", min(r for r, _ in best.values()) >= 20_000,
-         ", ".join(f"{d} {r / 1000:.1f} kpps" for d, (r, _) in best.items())),
-    ]  # fmt: skip
+    if iperf:
+        print("iperf3 3.x in UDP mode (`iperf3 -c 127.0.0.1 -p PORT -u -l 200 -b RATE×1600 -t 2 -J`, "
+              "server `iperf3 -s`): straight to its server, and through an empty-profile proxy "
+              "listening on the relay's port, with the TCP control channel carried straight to the "
+              "server by `socat TCP-LISTEN:PORT,fork TCP:127.0.0.1:SERVER`. Loss as iperf3's server "
+              "counted it.\n")  # fmt: skip
+        print("| offered kpps | direct: kpps, loss | via proxy: kpps, loss | proxy CPU µs/packet |")
+        print("|---|---|---|---|")
+        for r in iperf:
+            d, p = r["direct"], r["proxy"]
+            cells = ["—" if x is None else "{:.1f}, {:.2%}".format(x["kpps"], x["loss"]) for x in (d, p)]
+            cpu = "—" if p is None else "{:.1f}".format(p["cpu_us"])
+            print(f"| {r['rate'] / 1000:.0f} | {cells[0]} | {cells[1]} | {cpu} |")
+        print()
+    else:
+        print(
+            "iperf3 or socat is not installed: `apt-get install iperf3 socat` for the standard tool's rows.\n"
+        )
+
     print("| goal | met | measured |")
     print("|---|---|---|")
-    for goal, met, measured in goals:
-        print(f"| {goal} | {'yes' if met else 'no'} | {measured} |")
-    load = os.getloadavg()
-    print(
-        f"\nLoad average at the end: {load[0]:.2f} (2 cores shared with other work); "
-        "the machine floor row shows what the host's scheduling alone costs."
-    )
+    for profile, want in (("", 60_000), ("delay 5ms", 40_000)):
+        rows = rates[profile]
+        got, direct = highest(rows, "proxy_loss"), highest(rows, "direct_loss")
+        met = got >= want or (direct < want and got >= 0.9 * direct)
+        print(f"| ≥ {want // 1000} kpps with < 1% loss, `{profile or 'empty'}` "
+              f"(or ≥ 90% of the direct rate) | {'yes' if met else 'no'} | "
+              f"{got / 1000:.0f} kpps via proxy; direct {direct / 1000:.0f} kpps |")  # fmt: skip
+    if captures:
+        c = captures[""]["captured"]
+        d = captures["delay 20ms"]["captured"]
+        e50, e99 = np.percentile(c, [50, 99])
+        d50 = np.percentile(d, 50) - 20.0
+        print(f"| empty profile added latency p50 ≤ 0.050 ms | {'yes' if e50 <= 0.05 else 'no'} | "
+              f"{e50:.3f} ms (floor p50 {f50:.3f}) |")  # fmt: skip
+        print(f"| empty profile added latency p99 ≤ 0.200 ms | {'yes' if e99 <= 0.2 else 'no'} | "
+              f"{e99:.3f} ms = {e99 / max(f99, g99):.2f} × floor p99 |")  # fmt: skip
+        print(f"| `delay 20ms` p50 error ≤ 0.020 ms | {'yes' if abs(d50) <= 0.02 else 'no'} | {d50:.3f} ms |")
+    print(f"\nLoad average at the end: {os.getloadavg()[0]:.2f}.")
     return 0
 
 
