@@ -2,7 +2,8 @@
 
 The models (`netem.profile`, `netem.model`, `netem.distributions`, `netem.traces`)
 are pure and seeded: they never read a clock or open a socket, so the simulator
-and the proxy share them. The proxy (`netem.proxy`) is the asyncio shell. This
+and the proxy share them. The proxy (`netem.proxy`) is the asyncio shell;
+`netem.capture` measures it as a receiver on the wire does (tcpdump on loopback). This
 package imports nothing of wiremote's. Semantics: netem/SEMANTICS.md.
 """
 

@@ -7,7 +7,7 @@ counts, within 20 µs in the median delay. p50s only here; the p99s are in the b
 (bench/bench_proxy.py), which this loaded host makes noisy.
 
 The goals (added latency p50 ≤ 50 µs; a 20 ms delay's p50 error ≤ 20 µs) hold beyond
-the machine's floor measured just before: how late a bare loop wakes for a deadline. A
+the machine's floor measured just before and after (the larger): how late a bare loop wakes for a deadline. A
 process woken by a datagram waits for the CPU like that loop does, so on a host whose
 other work delays every wake-up by 100 µs no proxy could do better.
 """
@@ -82,8 +82,9 @@ def captured_trial(profile: str) -> tuple[list[float], dict, int, int]:
     ids=["empty", "delay20ms"],
 )
 def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms, p50_limit_ms):
-    floor_p50_ms = statistics.median(wait_floor_ms())
+    floor_before_ms = statistics.median(wait_floor_ms())
     delays_ms, stats, into, out = captured_trial(profile)
+    floor_p50_ms = max(floor_before_ms, statistics.median(wait_floor_ms()))  # the load may change
     assert into == COUNT  # the capture saw every datagram go in
     # The proxy counted exactly what crossed the wire, both ways.
     assert stats["received"] == into
