@@ -268,8 +268,9 @@ class DirectionStats:
         self.queue_depth = 0  # copies scheduled and not yet sent
         self.delay_bins = [0] * len(DELAY_BIN_EDGES_MS)
         self.delay_sum_ms = 0.0  # of every copy sent: the Prometheus histogram's sum
-        self._delay_ms = np.zeros(RECENT_SAMPLES)
-        self._lateness_ms = np.zeros(RECENT_SAMPLES)
+        # Plain lists: a list store costs a tenth of a numpy scalar store, on the hot path.
+        self._delay_ms = [0.0] * RECENT_SAMPLES
+        self._lateness_ms = [0.0] * RECENT_SAMPLES
         self._samples = 0
         self._max_lateness_ms = 0.0
         self._highest_sent_seq = -1
@@ -295,8 +296,8 @@ class DirectionStats:
         """The counters, the delay histogram and recent delay percentiles (ms), as JSON-ready data."""
         with self.lock:
             n = min(self._samples, RECENT_SAMPLES)
-            delays = self._delay_ms[:n].copy()
-            lateness = self._lateness_ms[:n].copy()
+            delays = self._delay_ms[:n]  # copies; made arrays outside the lock
+            lateness = self._lateness_ms[:n]
             out: dict[str, Any] = {
                 "received": self.received,
                 "sent": self.sent,
@@ -313,8 +314,8 @@ class DirectionStats:
                 "delay_sum_ms": self.delay_sum_ms,
                 "max_lateness_ms": self._max_lateness_ms,
             }
-        out["delay_ms"] = _percentiles(delays)
-        out["lateness_ms"] = _percentiles(lateness)
+        out["delay_ms"] = _percentiles(np.array(delays))
+        out["lateness_ms"] = _percentiles(np.array(lateness))
         out["lateness_ms"]["max"] = out.pop("max_lateness_ms")
         return out
 
