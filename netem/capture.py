@@ -18,6 +18,7 @@ import shutil
 import signal
 import struct
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -200,3 +201,52 @@ def wait_floor_ms(count: int = 300, period_s: float = 0.001) -> list[float]:
             time.sleep(remaining_ns / 1e9)
         lateness_ms.append((time.monotonic_ns() - due_ns) / 1e6)
     return lateness_ms
+
+
+_RELAY_SOURCE = """
+import socket, sys, time
+upstream = ("127.0.0.1", int(sys.argv[1]))
+inbound = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+inbound.bind(("127.0.0.1", 0))
+outbound = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+print(inbound.getsockname()[1], flush=True)
+inbound.settimeout(float(sys.argv[2]))
+deadline = time.monotonic() + float(sys.argv[3])
+while time.monotonic() < deadline:
+    try:
+        data = inbound.recv(65536)
+    except socket.timeout:
+        break
+    outbound.sendto(data, upstream)
+"""
+
+
+class BareRelay:
+    """The floor of any userspace UDP relay here: a bare Python loop, blocking `recv` then `sendto`.
+
+    Its own process, as the proxy is, forwarding to 127.0.0.1:`upstream_port`; it exits
+    after `idle_s` without a datagram or `max_s` in all. A capture of it says what the
+    host costs a datagram that must wake a process and go through its two system calls.
+    """
+
+    def __init__(self, upstream_port: int, idle_s: float = 10.0, max_s: float = 120.0) -> None:
+        self.args = [sys.executable, "-c", _RELAY_SOURCE, str(upstream_port), str(idle_s), str(max_s)]
+        self.port = 0
+        self._proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> BareRelay:
+        self._proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, text=True)
+        assert self._proc.stdout is not None
+        self.port = int(self._proc.stdout.readline())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is not None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait(5)
+            if self._proc.stdout is not None:
+                self._proc.stdout.close()

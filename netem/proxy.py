@@ -47,6 +47,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -405,7 +406,7 @@ class Link:
 
     def offer_many(self, batch: list[Arrival]) -> None:
         """The datagrams of one wake-up, in arrival order. Loop thread only."""
-        if self._passthrough and type(self.model) is LinkModel and self.scheduler.idle():
+        if self.can_forward_now():
             self._forward_now(batch)
             return
         due: list[tuple[int, _Copy]] = []
@@ -414,32 +415,53 @@ class Link:
         if due:
             self.scheduler.submit_many(due, self._release, self._dropped)
 
-    def _forward_now(self, batch: list[Arrival]) -> None:
-        """The empty profile with nothing queued: each datagram leaves at once, from this thread.
+    def can_forward_now(self) -> bool:
+        """Whether a datagram may leave at once from the loop thread (see `send_now`)."""
+        return self._passthrough and type(self.model) is LinkModel and self.scheduler.idle()
 
-        What the model would say of each (one copy, due on arrival) is known, so the
-        model and the scheduler are skipped and the statistics are taken once per batch.
-        """
-        clock = clock_ns
-        results: list[tuple[int, int] | str] = []  # (arrival_ns, sent_ns), or a drop reason
+    def _forward_now(self, batch: list[Arrival]) -> None:
+        """`send_now` each of `batch`, then `record_sent_now`."""
+        results: list[tuple[int, int] | str] = []
         for data, arrival_ns, sock, addr, _mapping in batch:
-            sent_ns = clock()
-            try:
-                if addr is None:
-                    sock.send(data)
-                else:
-                    sock.sendto(data, addr)
-                results.append((arrival_ns, sent_ns))
-            except BlockingIOError:
-                results.append("send_buffer_full")
-            except OSError as exc:
-                results.append("send_error")
-                self.events.warning("send_error", "%s: %s", self.name, exc)
+            self.send_now(data, arrival_ns, sock, addr, results)
+        self.record_sent_now(results)
+
+    def send_now(
+        self,
+        data: bytes,
+        arrival_ns: int,
+        sock: socket.socket,
+        addr: Sockaddr | None,
+        results: list[tuple[int, int] | str],
+    ) -> None:
+        """The empty profile with nothing queued: send at once, from this thread (loop thread only).
+
+        What the model would say (one copy, due on arrival) is known, so the model and the
+        scheduler are skipped; the outcome goes onto `results` ((arrival_ns, sent_ns) or a
+        drop reason) for `record_sent_now`, which takes the statistics once per wake-up.
+        """
+        sent_ns = clock_ns()
+        try:
+            if addr is None:
+                sock.send(data)
+            else:
+                sock.sendto(data, addr)
+            results.append((arrival_ns, sent_ns))
+        except BlockingIOError:
+            results.append("send_buffer_full")
+        except OSError as exc:
+            results.append("send_error")
+            self.events.warning("send_error", "%s: %s", self.name, exc)
+
+    def record_sent_now(self, results: list[tuple[int, int] | str]) -> None:
+        """Count what `send_now` did, under one acquisition of the statistics' lock."""
+        if not results:
+            return
         stats = self.stats
         seq = self._arrival_seq
-        self._arrival_seq += len(batch)
+        self._arrival_seq += len(results)
         with stats.lock:
-            stats.received += len(batch)
+            stats.received += len(results)
             for result in results:
                 if isinstance(result, str):
                     stats.dropped[result] += 1
@@ -515,7 +537,7 @@ class Link:
         """Runs on the release thread (or inline when already due): send, then count."""
         reason = None
         try:
-            sent_ns = clock_ns()
+            sent_ns = clock_ns()  # after the call would add the wait for the GIL to come back
             if copy.addr is None:
                 copy.sock.send(copy.data)
             else:
@@ -632,8 +654,12 @@ class UdpProxy:
 
     # -- reading --------------------------------------------------------------
 
-    def _drain(self, rx: _RxSocket) -> list[tuple[bytes, Sockaddr, int]]:
-        """Read up to READ_BATCH datagrams from `rx`: each with its sender and kernel arrival time."""
+    def _drain(self, rx: _RxSocket) -> Iterator[tuple[bytes, Sockaddr, int]]:
+        """Read up to READ_BATCH datagrams from `rx`: each with its sender and kernel arrival time.
+
+        A generator, so that a datagram that may leave at once does so before the next read
+        (the last of which finds the socket empty: a system call and an exception).
+        """
         read_ns = clock_ns()
         kclock = self.kernel_clock
         kclock.refresh(read_ns)
@@ -642,7 +668,6 @@ class UdpProxy:
         buffers = [self._rx_view]
         view = self._rx_view
         limit = self.config.max_datagram_bytes
-        batch: list[tuple[bytes, Sockaddr, int]] = []
         for _ in range(READ_BATCH):
             try:
                 nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES)
@@ -664,8 +689,7 @@ class UdpProxy:
                 rx.link.count_drop("oversize")
                 self.events.warning("oversize", "more than %d bytes on the %s socket", limit, rx.link.name)
                 continue
-            batch.append((bytes(view[:nbytes]), addr, arrival_ns))
-        return batch
+            yield bytes(view[:nbytes]), addr, arrival_ns
 
     def _offer_batch(self, link: Link, batch: list[Arrival]) -> None:
         try:
@@ -677,25 +701,32 @@ class UdpProxy:
     def _read_listen(self) -> None:
         assert self._listen_rx is not None  # registered by start()
         arrivals: list[Arrival] = []
+        up = self.up
+        forward_now = up.can_forward_now()
+        sent_now: list[tuple[int, int] | str] = []
         for data, addr, arrival_ns in self._drain(self._listen_rx):
             try:
                 mapping = self.mappings.get(addr)
                 if mapping is None:
                     if arrivals:  # a new client's socket: what came before goes first
-                        self._offer_batch(self.up, arrivals)
+                        self._offer_batch(up, arrivals)
                         arrivals = []
                     mapping = self._open_mapping(addr, arrival_ns)
                     if mapping is None:
                         continue
                 mapping.last_active_ns = arrival_ns
-                arrivals.append((data, arrival_ns, mapping.sock, None, mapping))
+                if forward_now:
+                    up.send_now(data, arrival_ns, mapping.sock, None, sent_now)
+                else:
+                    arrivals.append((data, arrival_ns, mapping.sock, None, mapping))
             except Exception as exc:  # nothing a peer sends may stop the proxy
                 self.up.count_drop("internal_error")
                 self.events.warning(
                     "internal_error", "client datagram from %s: %s: %s", addr, type(exc).__name__, exc
                 )
+        up.record_sent_now(sent_now)
         if arrivals:
-            self._offer_batch(self.up, arrivals)
+            self._offer_batch(up, arrivals)
 
     def _read_upstream(self, mapping: Mapping, rx: _RxSocket) -> None:
         assert self._listen_sock is not None  # replies come only once started

@@ -6,10 +6,12 @@ datagram going in and its copy coming out; unique payloads pair the two. The pro
 counts, within 20 µs in the median delay. p50s only here; the p99s are in the benchmark
 (bench/bench_proxy.py), which this loaded host makes noisy.
 
-The goals (added latency p50 ≤ 50 µs; a 20 ms delay's p50 error ≤ 20 µs) hold beyond
-the machine's floor measured just before and after (the larger): how late a bare loop wakes for a deadline. A
-process woken by a datagram waits for the CPU like that loop does, so on a host whose
-other work delays every wake-up by 100 µs no proxy could do better.
+The goals hold beyond baselines measured in the same test, since on this shared host
+other work delays every wake-up by tens of µs, which no process here beats: the proxy adds
+at most 50 µs (p50) to what a bare relay (`netem.capture.BareRelay`: a Python loop, `recv`
+then `sendto`) costs a datagram, captured the same way; a 20 ms delay's p50 error is at
+most 20 µs beyond the machine's floor (how late a bare loop wakes for a deadline, the
+larger of before and after).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import time
 
 import pytest
 
-from netem.capture import Capture, match_delays, unavailable_reason, wait_floor_ms
+from netem.capture import BareRelay, Capture, match_delays, unavailable_reason, wait_floor_ms
 from tests.netem.test_proxy import LOCALHOST, ProxyProcess
 
 pytestmark = [
@@ -48,32 +50,53 @@ def send_unique(port: int, count: int = COUNT, rate_hz: float = RATE_HZ, size: i
     return payloads
 
 
-def captured_trial(profile: str) -> tuple[list[float], dict, int, int]:
-    """Delays (ms) seen by the capture, the proxy's up stats, and the captured in/out counts."""
+def captured(port: int, upstream_port: int) -> tuple[list[float], int, int]:
+    """Send COUNT unique datagrams to `port` under a capture: delays (ms) to `upstream_port`, in/out."""
+    capture = Capture([port, upstream_port])
+    with capture:
+        payloads = send_unique(port)
+        time.sleep(0.3)  # the last delayed copies leave
+    datagrams = capture.datagrams()
+    capture.close()
+    sent = set(payloads)
+    into = sum(1 for d in datagrams if d.dst_port == port and d.payload in sent)
+    out = sum(1 for d in datagrams if d.dst_port == upstream_port and d.payload in sent)
+    delays = match_delays(datagrams, port, upstream_port)
+    return [delays[p] / 1e6 for p in payloads if p in delays], into, out
+
+
+def upstream_sink() -> socket.socket:
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind((LOCALHOST, 0))
     sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
-    upstream_port = sink.getsockname()[1]
+    return sink
+
+
+def captured_trial(profile: str) -> tuple[list[float], dict, int, int]:
+    """Delays (ms) seen by the capture through the proxy, its up stats, and the captured counts."""
+    sink = upstream_sink()
     try:
-        with ProxyProcess(upstream_port, "--netem", profile) as proxy:
+        with ProxyProcess(sink.getsockname()[1], "--netem", profile) as proxy:
             send_unique(proxy.port, 10, 1000)  # the mapping opens before the capture counts
             time.sleep(0.2)
             status, _ = proxy.request("POST", "/reset")
             assert status == 200
-            capture = Capture([proxy.port, upstream_port])
-            with capture:
-                payloads = send_unique(proxy.port)
-                time.sleep(0.3)  # the last delayed copies leave
+            delays_ms, into, out = captured(proxy.port, sink.getsockname()[1])
             stats = proxy.stats()["up"]
-        datagrams = capture.datagrams()
-        capture.close()
     finally:
         sink.close()
-    sent = set(payloads)
-    into = sum(1 for d in datagrams if d.dst_port == proxy.port and d.payload in sent)
-    out = sum(1 for d in datagrams if d.dst_port == upstream_port and d.payload in sent)
-    delays = match_delays(datagrams, proxy.port, upstream_port)
-    return [delays[p] / 1e6 for p in payloads if p in delays], stats, into, out
+    return delays_ms, stats, into, out
+
+
+def bare_relay_p50_ms() -> float:
+    """The captured delay's median through a bare relay: the floor of any userspace relay here."""
+    sink = upstream_sink()
+    try:
+        with BareRelay(sink.getsockname()[1]) as relay:
+            delays_ms, _, _ = captured(relay.port, sink.getsockname()[1])
+    finally:
+        sink.close()
+    return statistics.median(delays_ms)
 
 
 @pytest.mark.parametrize(
@@ -82,9 +105,15 @@ def captured_trial(profile: str) -> tuple[list[float], dict, int, int]:
     ids=["empty", "delay20ms"],
 )
 def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms, p50_limit_ms):
-    floor_before_ms = statistics.median(wait_floor_ms())
+    # With a delay the release thread waits for a deadline: the floor is the bare loop's;
+    # without, a datagram wakes the proxy: the floor is the bare relay's.
+    def floor() -> float:
+        return statistics.median(wait_floor_ms()) if profile else bare_relay_p50_ms()
+
+    before_ms = floor()
     delays_ms, stats, into, out = captured_trial(profile)
-    floor_p50_ms = max(floor_before_ms, statistics.median(wait_floor_ms()))  # the load may change
+    after_ms = floor()
+    floor_p50_ms = max(before_ms, after_ms)  # the load may change meanwhile
     assert into == COUNT  # the capture saw every datagram go in
     # The proxy counted exactly what crossed the wire, both ways.
     assert stats["received"] == into
