@@ -33,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from netem.capture import Capture, match_delays, unavailable_reason, wait_floor_ms  # noqa: E402
+from netem.capture import BareRelay, Capture, match_delays, unavailable_reason, wait_floor_ms  # noqa: E402
 
 LOCALHOST = "127.0.0.1"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -178,6 +178,23 @@ def capture_trial(profile: str, count: int = 2000, rate_hz: float = 1000) -> dic
     return {"captured": captured, "stats": stats, "into": into, "out": len(captured)}
 
 
+def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
+    """Delay (ms) as tcpdump sees it through a bare relay (the floor of any userspace relay here)."""
+    upstream = sink_socket()
+    up_port = upstream.getsockname()[1]
+    with BareRelay(up_port) as relay:
+        tag = os.urandom(8)
+        payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+        cap = Capture([relay.port, up_port])
+        with cap:
+            blast((LOCALHOST, relay.port), rate_hz, 0, payloads)
+            time.sleep(0.3)
+    upstream.close()
+    delays = match_delays(cap.datagrams(), relay.port, up_port)
+    cap.close()
+    return np.array([delays[p] for p in payloads if p in delays]) / 1e6
+
+
 def iperf3_trials(rates_hz=RATES_HZ, duration_s: float = 2.0) -> list[dict]:
     """iperf3 -u at each rate: straight to its server, then through an empty-profile proxy."""
     server_port, relay_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
@@ -237,6 +254,7 @@ def main() -> int:
     f50, f99 = np.percentile(floor, [50, 99])
     why_no_capture = unavailable_reason()
     captures = {} if why_no_capture else {p: capture_trial(p) for p in ("", "delay 20ms")}
+    relay = None if why_no_capture else relay_trial()
     floor_after = np.array(wait_floor_ms(2000))
     g50, g99 = np.percentile(floor_after, [50, 99])
     rates = {p: throughput(p) for p in PROFILES}
@@ -253,7 +271,8 @@ def main() -> int:
 
     print("### Delay as a receiver sees it (tcpdump on `lo`, matched by payload)\n")
     print("`tcpdump -i lo --time-stamp-precision=nano` captures each datagram going into the proxy and "
-          "its copy going out; 2000 datagrams of 64 bytes at 1 kpps per profile. `/stats` is the "
+          "its copy going out; 2000 datagrams of 64 bytes at 1 kpps per profile, and through a bare "
+          "relay. `/stats` is the "
           "proxy's own figure for the same datagrams (kernel receive timestamp to its `sendto`). "
           "Floor: a bare loop waiting for 2000 deadlines 1 ms apart (`netem.capture.wait_floor_ms`), "
           "before and after the captures.\n")  # fmt: skip
@@ -263,6 +282,11 @@ def main() -> int:
     print(f"| machine floor (bare loop), after | {fmt(g50)} | {fmt(g99)} | {g99 / f99:.2f} | |")
     if why_no_capture:
         print(f"| capture | — | — | — | not run: {why_no_capture} |")
+    else:
+        r50, r99 = np.percentile(relay, [50, 99])
+        print(f"| bare relay (`netem.capture.BareRelay`: Python `recv` then `sendto`), capture | "
+              f"{fmt(r50)} | {fmt(r99)} | {r99 / max(f99, g99):.2f} | the floor of any userspace "
+              f"relay here; {len(relay)} of 2000 forwarded |")  # fmt: skip
     for profile, c in captures.items():
         name = f"`{profile}`" if profile else "empty profile (added latency)"
         target = 20.0 if profile else 0.0
@@ -329,7 +353,8 @@ def main() -> int:
         e50, e99 = np.percentile(c, [50, 99])
         d50 = np.percentile(d, 50) - 20.0
         print(f"| empty profile added latency p50 ≤ 0.050 ms | {'yes' if e50 <= 0.05 else 'no'} | "
-              f"{e50:.3f} ms (floor p50 {f50:.3f}) |")  # fmt: skip
+              f"{e50:.3f} ms (bare relay {r50:.3f}: the proxy adds {(e50 - r50) * 1000:.0f} µs to it; "
+              f"bare loop's floor p50 {f50:.3f}) |")  # fmt: skip
         print(f"| empty profile added latency p99 ≤ 0.200 ms | {'yes' if e99 <= 0.2 else 'no'} | "
               f"{e99:.3f} ms = {e99 / max(f99, g99):.2f} × floor p99 |")  # fmt: skip
         print(f"| `delay 20ms` p50 error ≤ 0.020 ms | {'yes' if abs(d50) <= 0.02 else 'no'} | {d50:.3f} ms |")
