@@ -26,10 +26,13 @@ start of the run, repeated every `repeat_s` if given:
 A partition is `netem = "loss 100%"`. Each fault opens a phase that lasts until the next
 fault (the first phase, before any fault, is the baseline). Per phase the report gives:
 
-- deviation (cross-track, every robot tick) and the robot's watchdog stops;
+- deviation (cross-track, every robot tick), the robot's watchdog stops and the sensing
+  watchdog's (control.max_observation_age_ms, on the node that decides the wheel speeds);
 - time to recover: from the end of the fault to the first moment after which, for
   RECOVERY_HOLD_S (1 s), the deviation stays below the threshold and the robot is under
-  control (its watchdog is not holding the wheels); null if that never happens in the phase;
+  control (neither watchdog is holding the wheels); null if that never happens in the phase;
+- for a fault, `sensing_resume_s`: from its end to the sensing watchdog's first resume after
+  it (null if it did not stop, or never resumed in the phase);
 - per link, messages sent in the phase that never arrived, against what the proxy reports it
   dropped in the same phase (the difference is what a dead receiver or a stale bound took);
 - the resident memory (VmRSS, /proc) of every process, sampled every second.
@@ -74,6 +77,7 @@ from wiremote.analysis import metrics as m
 from wiremote.analysis.summary import deviation_of
 from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
+from wiremote.nodes.cuts import Placement
 from wiremote.runs import layout
 from wiremote.runs.reader import RunData, read_run
 from wiremote.runs.writer import json_text
@@ -397,19 +401,30 @@ def recovery_time(t_s: np.ndarray, dev: np.ndarray, after_s: float, until_s: flo
     return None
 
 
+def _holds(run: RunData, node: str, kind: type, t_s: np.ndarray):
+    """A watchdog's events (stopped, age or silence) of `node`: the true times (s) it stopped and
+    resumed, and whether it held the wheels at each of the times t_s."""
+    events = run.events(node, kind)
+    times = run.true_ns(node, [e.t_ns for e in events]) * 1e-9 if events else np.zeros(0)
+    stopped = np.array([e.stopped == 1 for e in events], dtype=bool)
+    if not events:
+        return times, times, np.zeros(len(t_s), dtype=bool)
+    last = np.searchsorted(times, t_s, side="right") - 1
+    held = np.where(last >= 0, stopped[np.clip(last, 0, None)], False)
+    return times[stopped], times[~stopped], held
+
+
 def analyse(run: RunData, schedule: Schedule, boundaries, memory) -> dict:
     """The soak report of a run read back from its directory (all incarnations of every node)."""
     config = run.config
     t_s = run.truth["t_s"]
     dev = deviation_of(run)
     warmup = config["warmup_s"]
-    dog = run.events("robot", ev.Watchdog)
-    dog_t = run.true_ns("robot", [e.t_ns for e in dog]) * 1e-9
-    dog_stopped = np.array([e.stopped == 1 for e in dog], dtype=bool)
-    watchdog = dog_t[dog_stopped] if len(dog) else np.zeros(0)
-    # Whether the watchdog held the wheels at each truth sample: control has not resumed yet.
-    last = np.searchsorted(dog_t, t_s, side="right") - 1 if len(dog) else np.full(len(t_s), -1)
-    held = np.where(last >= 0, dog_stopped[np.clip(last, 0, None)] if len(dog) else False, False)
+    watchdog, _, dog_held = _holds(run, "robot", ev.Watchdog, t_s)
+    sensing_node = Placement.parse(config["placement.architecture"]).row.checks_observation_age
+    sensing, sensing_resumed, sensing_held = _holds(run, sensing_node, ev.SensingWatchdog, t_s)
+    # Whether a watchdog held the wheels at each truth sample: control has not resumed yet.
+    held = dog_held | sensing_held
 
     # Per directed link: send times (true, s) and whether each arrived (the reader matches them
     # across a node's incarnations).
@@ -436,8 +451,13 @@ def analyse(run: RunData, schedule: Schedule, boundaries, memory) -> dict:
             "end_s": round(stop, 3),
             "deviation_mm": m.deviation_summary(t_s[sel], dev[sel], start),
             "watchdog_stops": int(((watchdog >= start) & (watchdog < stop)).sum()),
+            "sensing_stops": int(((sensing >= start) & (sensing < stop)).sum()),
         }
         if fault is not None:
+            resumed = sensing_resumed[(sensing_resumed >= fault.end_s) & (sensing_resumed < stop)]
+            stopped = ((sensing >= start) & (sensing < stop)).any()
+            first = round(float(resumed[0] - fault.end_s), 3) if len(resumed) else None
+            phase["sensing_resume_s"] = first if stopped else None
             rec = recovery_time(t_s, np.where(held, np.inf, dev), fault.end_s, stop, threshold)
             phase["recovery_s"] = None if rec is None else round(rec, 3)
             phase["recovered"] = rec is not None
@@ -488,7 +508,7 @@ def format_report(report: dict) -> str:
     lines = [
         f"soak: {report['duration_s']:.0f} s, {report['architecture']}, recovery: deviation < "
         f"{report['recovery_threshold_mm']:.1f} mm for {report['recovery_hold_s']:.0f} s",
-        f"{'phase':<22}{'from':>7}{'dev p95':>9}{'max':>8}{'wdog':>6}{'recover':>9}"
+        f"{'phase':<22}{'from':>7}{'dev p95':>9}{'max':>8}{'wdog':>6}{'sense':>6}{'recover':>9}"
         "  lost/dropped (cam→ctl, ctl→robot)",
     ]
     for p in report["phases"]:
@@ -499,7 +519,8 @@ def format_report(report: dict) -> str:
         p95 = f"{d['p95']:.1f}" if d["p95"] is not None else "-"
         mx = f"{d['max']:.1f}" if d["max"] is not None else "-"
         lines.append(
-            f"{p['name']:<22}{p['start_s']:>7.1f}{p95:>9}{mx:>8}{p['watchdog_stops']:>6}{rec:>9}  {lost}"
+            f"{p['name']:<22}{p['start_s']:>7.1f}{p95:>9}{mx:>8}{p['watchdog_stops']:>6}"
+            f"{p.get('sensing_stops', 0):>6}{rec:>9}  {lost}"
         )
     for proc, g in sorted(report["memory_growth"].items()):
         lines.append(

@@ -183,6 +183,27 @@ def robot_summary(robot_events: list) -> dict:
     }
 
 
+def sensing_summary(node: str, max_observation_age_ms: float, events: list) -> dict:
+    """The sensing watchdog of the node that checks the observation's age (cuts.Cut.
+    checks_observation_age): how often it stopped commanding motion, and the longest stop
+    that ended in the run (its own clock; null if none ended)."""
+    stops = [e for e in events if type(e) is ev.SensingWatchdog]
+    longest_ns = None
+    since_ns = None
+    for e in stops:
+        if e.stopped:
+            since_ns = e.t_ns
+        elif since_ns is not None:
+            longest_ns = max(longest_ns or 0, e.t_ns - since_ns)
+            since_ns = None
+    return {
+        "node": node,
+        "max_observation_age_ms": max_observation_age_ms,
+        "stops": sum(1 for e in stops if e.stopped),
+        "longest_stop_ms": None if longest_ns is None else longest_ns * 1e-6,
+    }
+
+
 def rejected_summary(all_events: dict[str, list], codec_counts: dict[str, int] | None = None) -> dict:
     counts = Counter(codec_counts or {})
     for node_events in all_events.values():

@@ -94,6 +94,7 @@ def summarise(run: RunData) -> dict:
             delay_ms = run.sender_estimate.delay_ms[of_stream]
         senders[name] = m.sender_summary(strategies[name], own_sent, delay_ms) | m.age_summary(sent, released)
     s_mm, deviation_mm = tracking_of(run)
+    sensing_node = placement.row.checks_observation_age
     path = build.path(c)
     summary = {
         "architecture": placement.name,
@@ -109,6 +110,11 @@ def summarise(run: RunData) -> dict:
         "senders": senders,
         "streams": streams,
         "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
+        "sensing": m.sensing_summary(
+            sensing_node,
+            c["control.max_observation_age_ms"],
+            _windowed(run, sensing_node, ev.SensingWatchdog),
+        ),
         "rejected": m.rejected_summary(
             {node: run.events(node, ev.Rejected) for node in NODES},
             unlogged_rejections(run.directory) if run.mode != "sim" and run.directory is not None else None,
@@ -160,6 +166,7 @@ def format_table(summary: dict) -> str:
         f"{f(s['period_plus_delay_ms'])} ms",
         f"robot ticks        {summary['robot']['ticks']}, lateness p50 {f(r['p50'], '.3f')} "
         f"p99 {f(r['p99'], '.3f')} ms, watchdog stops {summary['robot']['watchdog_stops']}",
+        sensing_line(summary.get("sensing")),
     ]
     for name, st in summary.get("streams", {}).items():
         lines.append(
@@ -188,6 +195,20 @@ FLAG_LEGEND = (
     f"{FLAG_MARK} progress below {m.PROGRESS_FLAG_RATIO:g} of the ideal run's (no slip, noise or delay): "
     "a low deviation here does not mean good tracking"
 )
+
+
+def sensing_line(sensing: dict | None) -> str:
+    """The table line of a summary's sensing block (a result.json without one: a dash)."""
+    if not sensing:
+        return "sensing watchdog   —"
+    bound = sensing["max_observation_age_ms"]
+    longest = sensing["longest_stop_ms"]
+    return (
+        f"sensing watchdog   {sensing['node']}: "
+        + (f"stop beyond {bound:g} ms" if bound else "off")
+        + f", stops {sensing['stops']}"
+        + ("" if longest is None else f", longest {longest:.0f} ms")
+    )
 
 
 def progress_line(p: dict | None) -> str:

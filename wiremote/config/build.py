@@ -99,6 +99,7 @@ def _common(c: Config) -> dict:
         prior=_table(c, "prior"),
         learner=LearnerParams(c["learner.interval_s"], c["learner.forgetting"], c["learner.prior_weight"]),
         sync=SyncParams(c["sync.fast_interval_ms"], 8, c["sync.interval_ms"]),
+        max_observation_age_ms=c["control.max_observation_age_ms"],
     )
 
 

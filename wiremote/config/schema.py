@@ -19,6 +19,7 @@ from typing import Any
 from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
 from netem.traces import InputFileError, one_line, read_bounded_text
+from wiremote.nodes.node import MAX_OBSERVATION_AGE_MS
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 __all__ = [
@@ -283,6 +284,13 @@ SCHEMA: dict[str, Key] = {
     ),
     "control.lookahead_mm": Key(
         40.0, number(0, MAX_LENGTH_MM, low_open=True), "target distance ahead on the path (mm)"
+    ),
+    "control.max_observation_age_ms": Key(
+        MAX_OBSERVATION_AGE_MS,
+        number(0, MAX_PERIOD_MS),
+        "sensing watchdog: stop commanding motion while the newest observation is older (ms, in the "
+        "deciding node's clock; 0: off); default 250 = the camera link's 133 ms + 3.5 frames at 30 fps, "
+        "raise it with the camera link's delay",
     ),
     "camera.fps": Key(30.0, number(0.1, 1000), "camera frame rate (frames/s)"),
     "camera.position_noise_mm": Key(0.5, number(0, 1000), "sd of each measured coordinate (mm)"),

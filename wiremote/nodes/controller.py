@@ -18,6 +18,8 @@ from wiremote.nodes.cuts import Placement
 from wiremote.nodes.messages import Observation, RobotStatus, StatusEcho
 from wiremote.nodes.node import (
     MAX_ECHOES_PER_STATUS,
+    MAX_OBSERVATION_AGE_MS,
+    STOP,
     DelayPredictor,
     LearnerParams,
     Node,
@@ -48,6 +50,7 @@ class ControllerNode(Node):
         sync: SyncParams,
         start_ns: int,
         echo_status: bool = False,
+        max_observation_age_ms: float = MAX_OBSERVATION_AGE_MS,
     ):
         """`echo_status`: tell the robot which statuses arrived (StatusEcho), for the send
         strategy of its status stream; off when that stream keeps to the robot's tick."""
@@ -64,6 +67,10 @@ class ControllerNode(Node):
         self._sends_observation = row.carries("observation")
         self._sends_slip = row.carries("slip")
         self._stage_parts = row.stage_parts
+        # The sensing watchdog (0: off): here when the stage message carries no observation.
+        checks = row.checks_observation_age == "controller" and max_observation_age_ms > 0
+        self.max_observation_age_ns = int(max_observation_age_ms * 1e6) if checks else None
+        self.sensing_stopped = False
         self.strategy = strategy
         self.delay_predictor = delay_predictor
         self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)
@@ -98,8 +105,10 @@ class ControllerNode(Node):
         """Send what is due at now_ns: sync requests, the stage message."""
         self._run_sync(now_ns)
         if self._stream_due_ns is not None and now_ns >= self._stream_due_ns:
-            self._send_stage(now_ns)
-            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
+            sent = self._send_stage(now_ns)
+            # Withheld (the observation is too old to predict from): the stream pauses until
+            # the next observation, which resumes it at once.
+            self._stream_due_ns = self.strategy.next_send_ns(now_ns) if sent else None
 
     def handle_message(self, peer: str, message: object, now_ns: int) -> None:
         """The camera's observations, the robot's status, clock synchronisation; else refused."""
@@ -193,10 +202,14 @@ class ControllerNode(Node):
                 self._events.append(ev.SlipLearned(now_ns, wheel, b, error, self.model.mean_mm_s[wheel][b]))
 
     # --- output ---------------------------------------------------------------
-    def _send_stage(self, now_ns: int) -> None:
-        """Run steps 3..k that fall to the controller on the latest pose, send what step k produced."""
+    def _send_stage(self, now_ns: int) -> bool:
+        """Run steps 3..k that fall to the controller on the latest pose, send what step k produced;
+        False: withheld by the sensing watchdog (cuts 3 and 4)."""
         assert self._latest is not None
         obs_seq, capture_ns, pose = self._latest
+        stale = self._too_old(now_ns, capture_ns)
+        if stale and not self._commands:
+            return False  # no prediction from a pose this old: the robot's command watchdog stops it
         seq = self._next_seq("stage")
         # Each part's values in STAGE_PARTS order: ints, floats or tuples of floats by part,
         # which the row's message type takes by position.
@@ -218,7 +231,8 @@ class ControllerNode(Node):
                 target = self.selector.target_for(pose)
                 parts["target"] = target
                 if self._commands:
-                    left, right = parts["wheels"] = self.law.commands(pose, target, self.model)
+                    wheels = STOP if stale else self.law.commands(pose, target, self.model)
+                    left, right = parts["wheels"] = wheels
                     if self.delay_predictor.feedback:
                         self._pending.append((seq, now_ns, left, right))
                     else:
@@ -237,6 +251,7 @@ class ControllerNode(Node):
         self.strategy.on_sent(seq, now_ns)
         if self._status_echoes:
             self._send_status_echo(now_ns)
+        return True
 
     def _send_status_echo(self, now_ns: int) -> None:
         """The statuses received since the last echo, and their delays, back to the robot."""
@@ -244,3 +259,15 @@ class ControllerNode(Node):
         delays = tuple(d for _, d in self._status_echoes)
         self._status_echoes.clear()
         self._outgoing.append(("robot", StatusEcho(self._next_seq("status_echo"), now_ns, seqs, delays)))
+
+    def _too_old(self, now_ns: int, capture_ns: int) -> bool:
+        """The sensing watchdog: whether the observation captured at capture_ns (own clock) is
+        too old to act on at now_ns; logs a SensingWatchdog event when that changes."""
+        if self.max_observation_age_ns is None:
+            return False
+        age_ns = now_ns - capture_ns
+        stale = age_ns > self.max_observation_age_ns
+        if stale != self.sensing_stopped:
+            self.sensing_stopped = stale
+            self._events.append(ev.SensingWatchdog(now_ns, int(stale), age_ns))
+        return stale

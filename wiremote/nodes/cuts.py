@@ -86,6 +86,19 @@ class Cut:
         return self.robot_runs("predict")
 
     @property
+    def checks_observation_age(self) -> str:
+        """Which node holds the wheels when its newest observation is too old to act on
+        (control.max_observation_age_ms): the one that runs step 5 and knows the capture time.
+
+        The robot at cuts 0-2, where the stage message carries the observation; the controller
+        at cut 5, which then sends a stop command. At cuts 3 and 4 the robot runs step 5 on a
+        prediction that carries no capture time, so the controller, which predicts from the
+        observation, withholds the stage message and the robot's command watchdog
+        (robot.command_timeout_ms) stops the wheels.
+        """
+        return "robot" if self.carries("observation") else "controller"
+
+    @property
     def controller_commands(self) -> bool:
         """The controller decides the wheel speeds, so it can log what it sent (architecture 1)."""
         return self.controller_runs("control")

@@ -14,6 +14,7 @@ __all__ = [
     "ObservationUsed",
     "PeerRestarted",
     "Rejected",
+    "SensingWatchdog",
     "SlipLearned",
     "StageSent",
     "StreamDelay",
@@ -46,6 +47,16 @@ class Watchdog(NamedTuple):
     t_ns: int
     stopped: int
     silence_ns: int
+
+
+class SensingWatchdog(NamedTuple):
+    """The node that decides the wheel speeds stopped commanding motion because its newest
+    observation was older than control.max_observation_age_ms (stopped=1), or resumed on a
+    fresh one (0); age: now − capture, own clock."""
+
+    t_ns: int
+    stopped: int
+    age_ns: int
 
 
 class StageSent(NamedTuple):
@@ -113,6 +124,7 @@ Event: TypeAlias = (
     Tick
     | CommandApplied
     | Watchdog
+    | SensingWatchdog
     | StageSent
     | StreamDelay
     | ObservationUsed

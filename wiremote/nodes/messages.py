@@ -257,7 +257,7 @@ class CarriesWheels(Stamped, Protocol):
 class AppliedCommand:
     """A change of the robot's wheel command, from `applied_ns` (robot clock) on."""
 
-    source_seq: int  # seq of the stage message it came from (-1: watchdog stop)
+    source_seq: int  # seq of the stage message it came from (-1: a watchdog's stop)
     applied_ns: int
     left_mm_s: float
     right_mm_s: float

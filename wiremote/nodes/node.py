@@ -32,6 +32,7 @@ from wiremote.nodes.messages import (
 
 __all__ = [
     "MAX_ECHOES_PER_STATUS",
+    "MAX_OBSERVATION_AGE_MS",
     "STOP",
     "CameraParams",
     "DelayPredictor",
@@ -41,6 +42,10 @@ __all__ = [
 ]
 
 STOP: Final = (0.0, 0.0)  # wheel speeds (left, right), mm/s
+# The sensing watchdog's default bound on the age of the newest observation (ms): the camera
+# link's 133 ms delay plus 3.5 frames at 30 fps (117 ms), which covers the frame interval
+# (33 ms), the wireless hop and a stage period of normal operation with two frames to spare.
+MAX_OBSERVATION_AGE_MS: Final = 250.0
 MAX_ECHOES_PER_STATUS: Final = 16
 
 

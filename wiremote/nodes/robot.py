@@ -30,6 +30,7 @@ from wiremote.nodes.messages import (
 )
 from wiremote.nodes.node import (
     MAX_ECHOES_PER_STATUS,
+    MAX_OBSERVATION_AGE_MS,
     STOP,
     LearnerParams,
     Node,
@@ -64,6 +65,7 @@ class RobotNode(Node):
         start_ns: int,
         status_history: int = 8,
         status_strategy: SendStrategy | None = None,
+        max_observation_age_ms: float = MAX_OBSERVATION_AGE_MS,
     ):
         """`status_strategy`: when the status leaves (the controller echoes it back with
         StatusEcho); None: with every tick, carrying that tick's echoes."""
@@ -82,6 +84,10 @@ class RobotNode(Node):
         self._acts_every_tick = row.robot_acts_every_tick
         self.tick_ns = int(robot.tick_ms * 1e6)
         self.timeout_ns = int(robot.command_timeout_ms * 1e6)
+        # The sensing watchdog (0: off): here when the stage message carries the observation.
+        checks = row.checks_observation_age == "robot" and max_observation_age_ms > 0
+        self.max_observation_age_ns = int(max_observation_age_ms * 1e6) if checks else None
+        self.sensing_stopped = False
         self.estimator = PoseEstimator(robot.max_wheel_speed_mm_s)
         self.model = BinnedErrorModel(prior, learner.forgetting, learner.prior_weight)
         self.learner = SlipLearner(self.model, robot, learner.interval_s)
@@ -208,7 +214,9 @@ class RobotNode(Node):
             if self._stopped:
                 self._stopped = False
                 self._events.append(ev.Watchdog(now_ns, 0, int(silence)))
-            wheels, source = self._decide(now_ns)
+            wheels, source = STOP, -1
+            if not self._too_old(now_ns):
+                wheels, source = self._decide(now_ns)
         if wheels != self.wheels:
             self.wheels = wheels
             self.history.add(now_ns, *wheels)
@@ -228,6 +236,18 @@ class RobotNode(Node):
         if self.status_strategy is not None:
             self.status_strategy.on_sent(status.seq, now_ns)
             self._status_due_ns = self.status_strategy.next_send_ns(now_ns)
+
+    def _too_old(self, now_ns: int) -> bool:
+        """The sensing watchdog: whether the newest observation (its capture time in our clock)
+        is too old to act on at now_ns; logs a SensingWatchdog event when that changes."""
+        if self.max_observation_age_ns is None or self._estimate is None:
+            return False
+        age_ns = now_ns - self._estimate[0]
+        stale = age_ns > self.max_observation_age_ns
+        if stale != self.sensing_stopped:
+            self.sensing_stopped = stale
+            self._events.append(ev.SensingWatchdog(now_ns, int(stale), age_ns))
+        return stale
 
     def _decide(self, now_ns: int) -> tuple[tuple[float, float], int]:
         """Steps k+1..5 on the newest stage message: the wheel speeds and the seq they come from."""
