@@ -442,10 +442,7 @@ class Link:
         """
         sent_ns = clock_ns()
         try:
-            if addr is None:
-                sock.send(data)
-            else:
-                sock.sendto(data, addr)
+            self._send(sock, data, addr)
             results.append((arrival_ns, sent_ns))
         except BlockingIOError:
             results.append("send_buffer_full")
@@ -533,15 +530,28 @@ class Link:
             if copy.mapping is not None:
                 copy.mapping.pending -= 1
 
+    def _send(self, sock: socket.socket, data: bytes, addr: Sockaddr | None) -> None:
+        """Send one datagram. A connected UDP socket reports an ICMP error about an *earlier*
+        datagram (the peer's port was closed: a node not up yet, or restarting) on the next call,
+        which then sends nothing; that error is noted and the datagram sent again, once."""
+        for attempt in (0, 1):
+            try:
+                if addr is None:
+                    sock.send(data)
+                else:
+                    sock.sendto(data, addr)
+                return
+            except ConnectionRefusedError as exc:
+                if attempt:
+                    raise
+                self.events.warning("icmp_error", "%s: an earlier datagram: %s", self.name, exc)
+
     def _release(self, copy: _Copy, due_ns: int) -> None:
         """Runs on the release thread (or inline when already due): send, then count."""
         reason = None
         try:
             sent_ns = clock_ns()  # after the call would add the wait for the GIL to come back
-            if copy.addr is None:
-                copy.sock.send(copy.data)
-            else:
-                copy.sock.sendto(copy.data, copy.addr)
+            self._send(copy.sock, copy.data, copy.addr)
         except BlockingIOError:
             reason = "send_buffer_full"
         except OSError as exc:

@@ -51,3 +51,33 @@ def test_reset_restores_the_draws_the_proxy_started_with():
     first = verdicts()
     proxy.reset()
     assert verdicts() == first
+
+
+class _RefusedOnce:
+    """A connected UDP socket holding an ICMP port-unreachable from an earlier datagram: the next
+    send raises ECONNREFUSED and sends nothing, as Linux does; the one after goes through."""
+
+    def __init__(self, refusals: int) -> None:
+        self.refusals = refusals
+        self.sent: list[bytes] = []
+
+    def send(self, data: bytes) -> int:
+        if self.refusals:
+            self.refusals -= 1
+            raise ConnectionRefusedError(111, "Connection refused")
+        self.sent.append(data)
+        return len(data)
+
+
+def test_an_icmp_error_about_an_earlier_datagram_does_not_lose_this_one():
+    link = Link("up", parse_profile(""), np.random.default_rng(1), _Collect(), RateLimitedLog(log))
+    sock = _RefusedOnce(refusals=1)
+    results: list = []
+    link.send_now(b"x" * 20, 5 * MS, sock, None, results)
+    assert sock.sent == [b"x" * 20] and results[0] != "send_error"
+    assert link.events.counts["icmp_error"] == 1
+    # Refused twice in a row: this datagram is lost, counted as a send error.
+    sock = _RefusedOnce(refusals=2)
+    results = []
+    link.send_now(b"y" * 20, 6 * MS, sock, None, results)
+    assert sock.sent == [] and results == ["send_error"]
