@@ -92,33 +92,37 @@ class ReferencePath:
         figure-eight) on the branch it is on; it is also cheap per tick.
         """
         xs, ys, s = self._xs, self._ys, self._s
-        vertices = len(xs) - 1 if self.closed else len(xs)  # a closed path repeats its first point
+        closed = self.closed
+        vertices = len(xs) - 1 if closed else len(xs)  # a closed path repeats its first point
         lap = 0.0
-        if self.closed:
+        if closed:
             lap = math.floor(s_guess_mm / self.length_mm) * self.length_mm
         i = self._index_at(s_guess_mm - lap)
-
-        def dist2(k: int) -> float:
-            k %= vertices
-            dx, dy = xs[k] - x_mm, ys[k] - y_mm
-            return dx * dx + dy * dy
-
-        def inside(k: int) -> bool:
-            return self.closed or 0 <= k < vertices
-
-        best = dist2(i)
+        # The walk, with the squared distance to vertex k (mod vertices) inlined: it runs every tick.
+        k = i % vertices
+        dx, dy = xs[k] - x_mm, ys[k] - y_mm
+        best = dx * dx + dy * dy
         max_steps = int(window_mm / SAMPLE_SPACING_MM) + 1
         for _ in range(max_steps):
-            if inside(i + 1) and (d := dist2(i + 1)) < best:
-                i, best = i + 1, d
-            elif inside(i - 1) and (d := dist2(i - 1)) < best:
-                i, best = i - 1, d
-            else:
-                break
+            k = i + 1
+            if closed or 0 <= k < vertices:
+                k %= vertices
+                dx, dy = xs[k] - x_mm, ys[k] - y_mm
+                if (d := dx * dx + dy * dy) < best:
+                    i, best = i + 1, d
+                    continue
+            k = i - 1
+            if closed or 0 <= k < vertices:
+                k %= vertices
+                dx, dy = xs[k] - x_mm, ys[k] - y_mm
+                if (d := dx * dx + dy * dy) < best:
+                    i, best = i - 1, d
+                    continue
+            break
         # Refine on the two segments that meet at vertex i.
         best_d2, best_s = math.inf, 0.0
         for k in (i - 1, i):
-            if not (inside(k) and inside(k + 1)):
+            if not (closed or (k >= 0 and k + 1 < vertices)):
                 continue
             a, b = k % vertices, (k + 1) % vertices
             ax, ay = xs[a], ys[a]
