@@ -384,14 +384,14 @@ class LinkModel:
         corrupt_bit = None
         if self._corrupt is not None and self._corrupt.draw(draws.uniform()) and size_bytes > 0:
             corrupt_bit = int(draws.uniform() * size_bytes * 8)
-        if self.queue_depth(now_ns) >= self.profile.limit_packets:
-            return (), "limit"
-        releases: list[Release] = []
-        if copies > 1:
-            # the copy re-enters the link as its own packet (netem re-enqueues the clone)
-            clone, _ = self._enqueue(now_ns, size_bytes, False)
-            releases.extend(clone)
+        q = self._queue
+        while q and q[0] <= now_ns:  # queue_depth, inlined: it runs for every packet
+            heapq.heappop(q)
         p = self.profile
+        if len(q) >= p.limit_packets:
+            return (), "limit"
+        # the copy re-enters the link as its own packet (netem re-enqueues the clone)
+        clone = self._enqueue(now_ns, size_bytes, False)[0] if copies > 1 else ()
         reorder = self._reorder
         if reorder is None or self._reorder_counter < p.reorder_gap - 1 or not reorder.draw(draws.uniform()):
             at_ns = self._release_time(now_ns, size_bytes)
@@ -406,9 +406,8 @@ class LinkModel:
             self._max_release_ns = at_ns
         if corrupt_bit is not None:
             stats.corrupted += 1
-        heapq.heappush(self._queue, at_ns)
-        releases.insert(0, Release(at_ns, corrupt_bit))
-        return tuple(releases), ""
+        heapq.heappush(q, at_ns)
+        return (Release(at_ns, corrupt_bit), *clone), ""
 
     def _release_time(self, now_ns: int, size_bytes: int) -> int:
         p = self.profile

@@ -123,9 +123,15 @@ def simulate(
         for pair, link in LINK_OF.items()
     }
 
+    # Per node, its methods the loop calls after every input, bound once.
+    next_timer = {n: node.next_timer_ns for n, node in nodes.items()}
+    take_outgoing = {n: node.take_outgoing for n, node in nodes.items()}
+    take_events = {n: node.take_events for n, node in nodes.items()}
+    push = heapq.heappush
+
     def schedule_timer(name: str) -> None:
         nonlocal order
-        local = nodes[name].next_timer_ns()
+        local = next_timer[name]()
         if local is None:
             scheduled[name] = None
             return
@@ -133,41 +139,50 @@ def simulate(
         if scheduled[name] != t:
             scheduled[name] = t
             order += 1
-            heapq.heappush(heap, (t, order, _TIMER, name, None))
+            push(heap, (t, order, _TIMER, name, None))
 
     def drain(name: str, now_ns: int) -> None:
         nonlocal order
-        node = nodes[name]
-        for peer, message in node.take_outgoing():
+        for peer, message in take_outgoing[name]():
             submit, link_kinds, sized, record = routes[(name, peer)]
             # The datagram the services would send, MAC included: the UDP payload,
             # which is what the proxy's `rate` counts too (wiremote.wire.sizes).
-            verdict = submit(now_ns, datagram_bytes(name, message) if sized else UNSIZED_BYTES)
+            releases, dropped = submit(now_ns, datagram_bytes(name, message) if sized else UNSIZED_BYTES)
             link_kinds.append(type(message))
             record.sent_ns.append(now_ns)
-            if not verdict.releases:
+            if not releases:
                 record.released_ns.append(-1)
-                reason = verdict.dropped or "loss"
+                reason = dropped or "loss"
                 record.dropped[reason] = record.dropped.get(reason, 0) + 1
                 continue
-            record.released_ns.append(verdict.releases[0].at_ns)
-            for release in verdict.releases:
-                if release.corrupt_bit is not None:
+            record.released_ns.append(releases[0].at_ns)
+            for at_ns, corrupt_bit in releases:
+                if corrupt_bit is not None:
                     # A flipped bit fails the MAC at the receiver: as good as lost.
                     record.dropped["corrupt"] = record.dropped.get("corrupt", 0) + 1
                     continue
                 order += 1
-                heapq.heappush(heap, (release.at_ns, order, _DELIVER, peer, (name, message)))
-        produced = node.take_events()
+                push(heap, (at_ns, order, _DELIVER, peer, (name, message)))
+        produced = take_events[name]()
         if keep_events:
             events[name].extend(produced)
-        schedule_timer(name)
+        # schedule_timer(name), inlined: it follows every input.
+        local = next_timer[name]()
+        if local is None:
+            scheduled[name] = None
+            return
+        t = to_true[name](local)
+        if scheduled[name] != t:
+            scheduled[name] = t
+            order += 1
+            push(heap, (t, order, _TIMER, name, None))
 
     for name in nodes:
         schedule_timer(name)
     robot_local, camera_local, ctrl_local = to_local["robot"], to_local["camera"], to_local["controller"]
+    pop = heapq.heappop
     while heap:
-        t, _, kind, name, payload = heapq.heappop(heap)
+        t, _, kind, name, payload = pop(heap)
         if t > end_ns:
             break
         if kind == _TIMER:
