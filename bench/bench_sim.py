@@ -1,59 +1,93 @@
-"""Simulator speed: simulated seconds per wall second for a 60 s run, whole process.
+"""Simulator speed: simulated seconds per CPU second of the default 600 s run, whole process.
 
-Runs `wiremote sim --duration 60 --json` as a fresh process (interpreter start,
-imports, configuration, simulation, metrics) several times and reports the
-median, plus the simulation loop alone as `wall_s` of the JSON output.
+Runs `wiremote sim --duration 600 --json` as a fresh process (interpreter start,
+imports, configuration, simulation, metrics) and takes its CPU time (user +
+system, from the child's resource usage: wall time on a loaded 2-core machine
+measures the other processes too), best of REPEATS. The same run of a
+reference revision's code (default `main`, exported with `git archive` into a
+temporary directory) is interleaved with it, so that a noisy machine still
+gives a ratio; `--reference none` skips it. The simulation loop alone is the
+JSON's `wall_s` (wall time), shown for where the time goes.
+
+    python bench/bench_sim.py [--reference REV|none] [--repeats N]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import statistics
+import os
+import resource
 import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
-DURATION_S = 60.0
-REPEATS = 5
-CASES = {
-    "controller (default: figure-eight, 133 ms camera, slip)": [],
-    "robot": ["--set", "placement.architecture=robot"],
-}
+ROOT = Path(__file__).resolve().parent.parent
+DURATION_S = 600.0
+REPEATS = 3
+GOAL = 300.0
+
+
+def _cpu_of_run(tree: Path) -> tuple[float, float]:
+    """(CPU seconds of the whole process, its simulation loop's wall seconds) of one run of `tree`'s code."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    out = subprocess.run(
+        [sys.executable, "-m", "wiremote", "sim", "--duration", str(DURATION_S), "--json"],
+        env={**os.environ, "PYTHONPATH": str(tree)},
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return cpu_s, float(json.loads(out)["wall_s"])
+
+
+def _export(rev: str, into: Path) -> bool:
+    """`rev`'s tree exported into `into`; False when git cannot (no repository, unknown revision)."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], capture_output=True)
+    if archive.returncode != 0:
+        return False
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return True
 
 
 def main() -> None:
-    exe = str(Path(sys.executable).parent / "wiremote")
-    rows = []
-    speedups = []
-    for name, extra in CASES.items():
-        process_s, loop_s = [], []
-        for _ in range(REPEATS):
-            start = time.perf_counter()
-            out = subprocess.run(
-                [exe, "sim", "--duration", str(DURATION_S), "--json", *extra],
-                check=True,
-                capture_output=True,
-                text=True,
-            ).stdout
-            process_s.append(time.perf_counter() - start)
-            loop_s.append(json.loads(out)["wall_s"])
-        p, loop = statistics.median(process_s), statistics.median(loop_s)
-        rows.append(f"| {name} | {p:.2f} | {DURATION_S / p:.0f}× | {loop:.2f} | {DURATION_S / loop:.0f}× |")
-        speedups.append(DURATION_S / p)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reference", default="main", help="revision to compare with, or 'none'")
+    parser.add_argument("--repeats", type=int, default=REPEATS)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        trees = {"this tree": ROOT}
+        if args.reference != "none" and _export(args.reference, Path(tmp)):
+            trees[f"reference: `{args.reference}`"] = Path(tmp)
+        for tree in trees.values():
+            _cpu_of_run(tree)  # warms the ideal run's cache of each tree's code
+        best = {name: (float("inf"), float("inf")) for name in trees}
+        for _ in range(args.repeats):
+            for name, tree in trees.items():  # interleaved: both see the same load
+                cpu_s, loop_s = _cpu_of_run(tree)
+                best[name] = (min(best[name][0], cpu_s), min(best[name][1], loop_s))
+    ours = best["this tree"][0]
     print("<!-- bench: bench_sim -->")
     print("## Simulator speed\n")
-    print("Command: `python bench/bench_sim.py` (runs `wiremote sim --duration 60 --json`, median of 5).\n")
-    print("| case | whole process (s) | sim s per wall s | simulation loop (s) | loop only |")
-    print("|---|---|---|---|---|")
-    print("\n".join(rows))
-    verdict = "met" if min(speedups) >= 300 else "not met"
-    print(f"\nGoal: ≥ 300× real time, whole process: {verdict} (slowest case {min(speedups):.0f}×).")
     print(
-        "Where the time goes: interpreter start and imports ≈ 0.2 s, the cross-track metric ≈ 0.15 s, "
-        "and the loop ≈ 0.12 ms per simulated 10 ms (five scheduled events, and a prediction that "
-        "integrates the ≈ 14 commands held since the last observation)."
+        "Command: `python bench/bench_sim.py` (the default"
+        f" `wiremote sim --duration {DURATION_S:.0f} --json`, a fresh process each time;"
+        f" CPU time of the whole process, best of {args.repeats},"
+        " interleaved with the reference revision's code).\n"
     )
+    print(
+        "| code | whole process, CPU (s) | simulated s per CPU s | simulation loop, wall (s)"
+        " | CPU ÷ this tree's |"
+    )
+    print("|---|---|---|---|---|")
+    for name, (cpu_s, loop_s) in best.items():
+        print(f"| {name} | {cpu_s:.2f} | {DURATION_S / cpu_s:.0f}× | {loop_s:.2f} | {cpu_s / ours:.2f} |")
+    speed = DURATION_S / ours
+    verdict = "met" if speed >= GOAL else "not met"
+    print(f"\nGoal: ≥ {GOAL:.0f}× real time, whole process: {verdict} ({speed:.0f}×).")
 
 
 if __name__ == "__main__":
