@@ -64,6 +64,7 @@ class ReferencePath:
         self._xs: list[float] = points[:, 0].tolist()
         self._ys: list[float] = points[:, 1].tolist()
         self._s: list[float] = self.s_mm.tolist()
+        self._kdtree: cKDTree | None = None  # built on first use
 
     def start_pose(self) -> Pose:
         """The pose at the path's start, heading along its first segment."""
@@ -272,10 +273,10 @@ class ReferencePath:
 
     @property
     def _tree(self) -> cKDTree:
-        tree = self.__dict__.get("_kdtree")
+        tree = self._kdtree
         if tree is None:
             vertices = len(self.points_mm) - 1 if self.closed else len(self.points_mm)
-            tree = self.__dict__["_kdtree"] = cKDTree(self.points_mm[:vertices])
+            tree = self._kdtree = cKDTree(self.points_mm[:vertices])
         return tree
 
     def cross_track_brute_mm(self, xy_mm: ArrayLike) -> NDArray[np.float64]:
