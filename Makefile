@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean wheels soak fuzz
+.PHONY: demo test bench lint clean wheels soak fuzz compiled
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,11 @@ soak: $(STAMP)
 # Long, random property testing of every parser of outside input (the suite runs them derandomized).
 fuzz: $(STAMP)
 	HYPOTHESIS_PROFILE=fuzz $(BIN)/python -m pytest -q tests/fuzz tests/netem/test_profile.py tests/wire/test_codec.py
+
+# Optional: the simulator's pure packages compiled with mypyc into build/compiled/ (the source tree
+# stays pure Python, the default). Use: PYTHONPATH=build/compiled $(BIN)/wiremote sim ...
+compiled: $(STAMP)
+	$(BIN)/python deploy/build_compiled.py
 
 # The proxy's benchmark uses tcpdump, iperf3 and socat: installed where we may (root with
 # apt-get), otherwise said once; its rows for a missing tool say so and the rest still run.

@@ -1,0 +1,66 @@
+"""The optional mypyc build (`make compiled`, build/compiled/) simulates bit for bit what the
+pure-Python code does. Skipped where the compiled build is absent."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from wiremote.analysis.summary import sim_summary
+from wiremote.config.resolution import resolve
+from wiremote.runs.writer import json_text
+from wiremote.sim.simulator import simulate
+
+COMPILED = Path(__file__).resolve().parents[2] / "build" / "compiled"
+built = sorted((COMPILED / "wiremote" / "nodes").glob("pipeline*.so"))
+pytestmark = pytest.mark.skipif(not built, reason="no compiled build (make compiled)")
+
+CASES = {
+    "controller": [],
+    "robot": ["placement.architecture=robot"],
+    "cut2, lossy wireless": [
+        "placement.architecture=2",
+        "links.controller_robot=delay 5ms 3ms loss 5% duplicate 2%",
+    ],
+}
+
+PROBE = """
+import json, sys
+from wiremote.analysis.summary import sim_summary
+from wiremote.config.resolution import resolve
+from wiremote.nodes import pipeline
+from wiremote.runs.writer import json_text
+from wiremote.sim import simulator
+from wiremote.sim.simulator import simulate
+assert pipeline.__file__.endswith(".so") and simulator.__file__.endswith(".so"), "not the compiled build"
+r = simulate(resolve(overrides=json.loads(sys.argv[1]), seed=7, duration_s=20.0))
+truth = {k: v.tolist() for k, v in r.truth.items()}
+summary = json.loads(json_text(sim_summary(r)))
+print(json.dumps({"summary": summary, "truth": truth, "events": repr(r.events)}))
+"""
+
+
+@pytest.mark.parametrize("overrides", CASES.values(), ids=CASES.keys())
+def test_compiled_build_simulates_the_same(overrides: list[str]) -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, json.dumps(overrides)],
+        env={**os.environ, "PYTHONPATH": str(COMPILED)},
+        cwd=COMPILED,  # not the source tree, which `-c` would put first on the path
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    compiled = json.loads(out)
+    r = simulate(resolve(overrides=overrides, seed=7, duration_s=20.0))
+    summary = json.loads(json_text(sim_summary(r)))
+    summary.pop("wall_s", None)
+    compiled["summary"].pop("wall_s", None)
+    assert compiled["summary"] == summary
+    # Every true pose and every logged event, exactly: floats through JSON keep all their bits.
+    assert compiled["truth"] == {k: v.tolist() for k, v in r.truth.items()}
+    assert compiled["events"] == repr(r.events)
