@@ -6,7 +6,8 @@ system, from the child's resource usage: wall time on a loaded 2-core machine
 measures the other processes too), best of REPEATS. The same run of a
 reference revision's code (default `main`, exported with `git archive` into a
 temporary directory) is interleaved with it, so that a noisy machine still
-gives a ratio; `--reference none` skips it. The simulation loop alone is the
+gives a ratio; `--reference none` skips it. Where `make compiled` has built
+build/compiled/ (from the tree as it was then), that build runs too. The simulation loop alone is the
 JSON's `wall_s` (wall time), shown for where the time goes.
 
     python bench/bench_sim.py [--reference REV|none] [--repeats N]
@@ -60,6 +61,9 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         trees = {"this tree": ROOT}
+        compiled = ROOT / "build" / "compiled"
+        if any((compiled / "wiremote" / "nodes").glob("*.so")):
+            trees["this tree, compiled (`make compiled`)"] = compiled
         if args.reference != "none" and _export(args.reference, Path(tmp)):
             trees[f"reference: `{args.reference}`"] = Path(tmp)
         for tree in trees.values():
