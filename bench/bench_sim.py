@@ -7,7 +7,7 @@ measures the other processes too), best of REPEATS. The same run of a
 reference revision's code (default `main`, exported with `git archive` into a
 temporary directory) is interleaved with it, so that a noisy machine still
 gives a ratio; `--reference none` skips it. Where `make compiled` has built
-build/compiled/ (from the tree as it was then), that build runs too. The simulation loop alone is the
+build/compiled/ from the sources as they are, that build runs too. The simulation loop alone is the
 JSON's `wall_s` (wall time), shown for where the time goes.
 
     python bench/bench_sim.py [--reference REV|none] [--repeats N]
@@ -63,7 +63,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         trees = {"this tree": ROOT}
         compiled = ROOT / "build" / "compiled"
-        if any((compiled / "wiremote" / "nodes").glob("*.so")):
+        digest = compiled / "SOURCE_DIGEST"
+        sys.path.insert(0, str(ROOT / "deploy"))
+        from build_compiled import source_digest
+
+        if digest.exists() and digest.read_text() == source_digest(ROOT):  # built from these sources
             trees["this tree, compiled (`make compiled`)"] = compiled
         if args.reference != "none" and _export(args.reference, Path(tmp)):
             trees[f"reference: `{args.reference}`"] = Path(tmp)

@@ -12,6 +12,7 @@ their field annotations, which a compiled class no longer holds as written.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -21,6 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "build" / "compiled"
 PACKAGES = ("wiremote/model", "wiremote/nodes", "wiremote/sim")
+COPIED = ("wiremote", "netem", "services")  # all that `wiremote` imports
 INTERPRETED = {"__init__.py", "messages.py", "events.py"}
 
 SETUP = """
@@ -33,12 +35,22 @@ setup(name="wiremote-compiled", ext_modules=mypycify(["--no-warn-unused-configs"
 """
 
 
+def source_digest(root: Path) -> str:
+    """A hash of the Python sources of the packages copied from `root`: the build is stale when it differs."""
+    digest = hashlib.sha256()
+    for package in COPIED:
+        for f in sorted((root / package).rglob("*.py")):
+            digest.update(str(f.relative_to(root)).encode())
+            digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
 def main() -> int:
     """Copy the tree into build/compiled/ and compile its loop's modules there; mypyc's exit code."""
     shutil.rmtree(OUT, ignore_errors=True)
     OUT.mkdir(parents=True)
     ignore = shutil.ignore_patterns("__pycache__", "*.so")
-    for package in ("wiremote", "netem", "services"):  # all that `wiremote` imports
+    for package in COPIED:
         shutil.copytree(ROOT / package, OUT / package, ignore=ignore)
     shutil.copy(ROOT / "pyproject.toml", OUT / "pyproject.toml")  # mypy's configuration
     (OUT / "setup_compiled.py").write_text(SETUP)
@@ -49,7 +61,10 @@ def main() -> int:
         if f.name not in INTERPRETED
     ]
     command = [sys.executable, "setup_compiled.py", ",".join(modules), "build_ext", "--inplace"]
-    return subprocess.run(command, cwd=OUT, env={**os.environ, "PYTHONPATH": str(OUT)}).returncode
+    code = subprocess.run(command, cwd=OUT, env={**os.environ, "PYTHONPATH": str(OUT)}).returncode
+    if code == 0:
+        (OUT / "SOURCE_DIGEST").write_text(source_digest(ROOT))
+    return code
 
 
 if __name__ == "__main__":

@@ -16,9 +16,27 @@ from wiremote.config.resolution import resolve
 from wiremote.runs.writer import json_text
 from wiremote.sim.simulator import simulate
 
-COMPILED = Path(__file__).resolve().parents[2] / "build" / "compiled"
-built = sorted((COMPILED / "wiremote" / "nodes").glob("pipeline*.so"))
-pytestmark = pytest.mark.skipif(not built, reason="no compiled build (make compiled)")
+ROOT = Path(__file__).resolve().parents[2]
+COMPILED = ROOT / "build" / "compiled"
+
+
+def _build_state() -> str | None:
+    """Why the compiled build cannot be compared (absent, or built from other sources); None: it can."""
+    if not sorted((COMPILED / "wiremote" / "nodes").glob("pipeline*.so")):
+        return "no compiled build (make compiled)"
+    sys.path.insert(0, str(ROOT / "deploy"))
+    try:
+        from build_compiled import source_digest
+    finally:
+        sys.path.pop(0)
+    digest = COMPILED / "SOURCE_DIGEST"
+    if not digest.exists() or digest.read_text() != source_digest(ROOT):
+        return "the compiled build is of other sources (make compiled again)"
+    return None
+
+
+_why_not = _build_state()
+pytestmark = pytest.mark.skipif(_why_not is not None, reason=_why_not or "")
 
 CASES = {
     "controller": [],
