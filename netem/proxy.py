@@ -726,9 +726,9 @@ class UdpProxy:
                         continue
                 mapping.last_active_ns = arrival_ns
                 if forward_now:
-                    up.send_now(data, arrival_ns, mapping.sock, None, sent_now)
+                    up.send_now(data, arrival_ns, mapping.sock, self._upstream_sockaddr, sent_now)
                 else:
-                    arrivals.append((data, arrival_ns, mapping.sock, None, mapping))
+                    arrivals.append((data, arrival_ns, mapping.sock, self._upstream_sockaddr, mapping))
             except Exception as exc:  # nothing a peer sends may stop the proxy
                 self.up.count_drop("internal_error")
                 self.events.warning(
@@ -741,9 +741,14 @@ class UdpProxy:
     def _read_upstream(self, mapping: Mapping, rx: _RxSocket) -> None:
         assert self._listen_sock is not None  # replies come only once started
         listen, client = self._listen_sock, mapping.client_addr
-        arrivals: list[Arrival] = [
-            (data, arrival_ns, listen, client, None) for data, _, arrival_ns in self._drain(rx)
-        ]
+        upstream = self._upstream_sockaddr
+        assert upstream is not None  # resolved by start
+        arrivals: list[Arrival] = []
+        for data, source, arrival_ns in self._drain(rx):
+            if source[:2] != upstream[:2]:  # only the upstream's replies go back to the client
+                self.down.count_drop("foreign_source")
+                continue
+            arrivals.append((data, arrival_ns, listen, client, None))
         if arrivals:
             mapping.last_active_ns = arrivals[-1][1]
             self._offer_batch(self.down, arrivals)
@@ -763,7 +768,7 @@ class UdpProxy:
             if mapping is None:
                 return
         mapping.last_active_ns = now_ns
-        self.up.offer(data, now_ns, mapping.sock, None, mapping)
+        self.up.offer(data, now_ns, mapping.sock, self._upstream_sockaddr, mapping)
 
     def from_upstream(self, data: bytes, mapping: Mapping, arrival_ns: int | None = None) -> None:
         """A reply from the upstream on a mapping's socket: into the down direction, to its client."""
@@ -799,7 +804,9 @@ class UdpProxy:
             stamps, counter = enable_rx_options(sock)
             self.kernel_timestamps &= stamps
             self.kernel_drop_counter &= counter
-            sock.connect(self._upstream_sockaddr)  # replies from anyone else are refused
+            # Not connected: a connected UDP socket takes the upstream's ICMP errors (port
+            # unreachable while it restarts) as a socket error, which stops libuv's poll of it
+            # for good; replies from anyone but the upstream are dropped when read instead.
         except OSError as exc:
             self.up.count_drop("upstream_unreachable")
             self.events.warning("upstream_unreachable", "%s", exc)
