@@ -1,20 +1,9 @@
 """The deterministic simulator: the nodes and the netem link models in virtual time, and a send
 strategy against one link model alone (`strategy_loop`).
 
-The package re-exports each module's `__all__`.
+The package re-exports each module's `__all__` (read from its source, so one list per module).
 """
 
-from __future__ import annotations
+from wiremote._reexport import lazy_reexports
 
-from wiremote.sim.simulator import UNSIZED_BYTES, LinkRecord, SimResult, simulate
-from wiremote.sim.strategy_loop import drive
-
-__all__ = [
-    # simulator
-    "UNSIZED_BYTES",
-    "LinkRecord",
-    "SimResult",
-    "simulate",
-    # strategy_loop
-    "drive",
-]
+__getattr__, __dir__, __all__, _EXPORTS = lazy_reexports(__name__, __file__, globals())
