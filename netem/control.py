@@ -35,10 +35,10 @@ from typing import Any
 
 from netem.http import (
     JSON,
-    MAX_HEADER_BYTES,
     MAX_JSON_DEPTH,
     REQUEST_TIMEOUT_S,
     HttpError,
+    HttpServer,
     http_response,
     json_depth,
     read_request,
@@ -62,7 +62,7 @@ def is_loopback(host: str) -> bool:
         return False  # a host name: it may resolve to any interface
 
 
-class ControlServer:
+class ControlServer(HttpServer):
     """The control API of one process's proxies; `token` None serves without authentication.
 
     `proxy` is the proxy the process was started with (the JSON routes act on it), adopted
@@ -78,14 +78,13 @@ class ControlServer:
         name: str = "proxy",
         seed: int = 0,
     ):
-        self.address = address
+        super().__init__(address, "control")
         self.requests = 0
         self.errors = 0
         self.unauthorized = 0
         self.refused = 0  # connections closed at once, beyond MAX_CONNECTIONS
         self.active = 0
         self._expected = None if token is None else f"Bearer {token}".encode()
-        self._server: asyncio.Server | None = None
         self.api = ToxiproxyApi(seed if proxy is None else proxy.config.seed)
         self.startup = None if proxy is None else self.api.adopt(name, proxy)
 
@@ -98,25 +97,9 @@ class ControlServer:
             raise HttpError(404, f"the startup link {self.startup.name!r} is deleted or disabled")
         return self.startup.proxy
 
-    @property
-    def bound_address(self) -> Address:
-        """The address the server listens on (its port when 0 was asked)."""
-        if self._server is None:
-            raise RuntimeError("the control server is not started")
-        host, port = self._server.sockets[0].getsockname()[:2]
-        return Address(host, port)
-
-    async def start(self) -> None:
-        """Listen on `address`."""
-        self._server = await asyncio.start_server(
-            self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
-        )
-
     async def stop(self) -> None:
         """Stop listening and wait for the server to close; the proxies created through the API stop."""
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
+        await super().stop()
         for hosted in list(self.api.proxies.values()):
             if hosted is not self.startup:  # the startup proxy is its owner's to stop
                 await self.api.delete(hosted)

@@ -9,6 +9,8 @@ import asyncio
 import json
 from typing import Any
 
+from netem.proxy import Address
+
 __all__ = [
     "JSON",
     "MAX_BODY_BYTES",
@@ -18,6 +20,7 @@ __all__ = [
     "MAX_REQUEST_LINE_BYTES",
     "REQUEST_TIMEOUT_S",
     "HttpError",
+    "HttpServer",
     "http_response",
     "json_depth",
     "read_request",
@@ -139,3 +142,36 @@ def http_response(status: int, payload: Any, content_type: str = "application/js
         "Connection: close\r\n\r\n"
     )
     return head.encode("latin-1") + body
+
+
+class HttpServer:
+    """The lifecycle both HTTP endpoints share (the control API, the metrics endpoint): listen on
+    `address` with the bounded request head, report the bound address, stop. Subclasses serve."""
+
+    def __init__(self, address: Address, name: str) -> None:
+        self.address = address
+        self._name = name
+        self._server: asyncio.Server | None = None
+
+    @property
+    def bound_address(self) -> Address:
+        """The address the server listens on (its port when 0 was asked)."""
+        if self._server is None:
+            raise RuntimeError(f"the {self._name} server is not started")
+        host, port = self._server.sockets[0].getsockname()[:2]
+        return Address(host, port)
+
+    async def start(self) -> None:
+        """Listen on `address`."""
+        self._server = await asyncio.start_server(
+            self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
+        )
+
+    async def stop(self) -> None:
+        """Stop listening and wait for the server to close."""
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        raise NotImplementedError

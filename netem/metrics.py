@@ -36,7 +36,7 @@ import logging
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from netem.http import MAX_HEADER_BYTES, REQUEST_TIMEOUT_S, HttpError, http_response, read_request
+from netem.http import REQUEST_TIMEOUT_S, HttpError, HttpServer, http_response, read_request
 from netem.proxy import DELAY_BIN_EDGES_MS, Address, UdpProxy
 
 log = logging.getLogger(__name__)
@@ -128,7 +128,7 @@ def _le(upper_s: float) -> str:
     return repr(float(upper_s))
 
 
-class MetricsServer:
+class MetricsServer(HttpServer):
     """`GET /metrics` (and nothing else) over HTTP/1.1 on asyncio streams, one request per connection.
 
     `render()` returns the exposition; it runs on the event loop thread. Requests are read with
@@ -136,31 +136,9 @@ class MetricsServer:
     """
 
     def __init__(self, address: Address, render: Callable[[], bytes]):
-        self.address = address
+        super().__init__(address, "metrics")
         self.render = render
         self.scrapes = 0
-        self._server: asyncio.Server | None = None
-
-    @property
-    def bound_address(self) -> Address:
-        """The address the server listens on (its port when 0 was asked)."""
-        if self._server is None:
-            raise RuntimeError("the metrics server is not started")
-        host, port = self._server.sockets[0].getsockname()[:2]
-        return Address(host, port)
-
-    async def start(self) -> None:
-        """Listen on `address`."""
-
-        self._server = await asyncio.start_server(
-            self._serve, self.address.host, self.address.port, limit=MAX_HEADER_BYTES
-        )
-
-    async def stop(self) -> None:
-        """Stop listening."""
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
 

@@ -21,7 +21,8 @@ from wiremote.analysis.placement_map import (
     run_map,
 )
 from wiremote.analysis.sweep import RESULTS, SweepError
-from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
+from wiremote.cli.args import REPEATS
+from wiremote.cli.sweep import add_batch_options, add_batch_output_options
 from wiremote.runs import layout
 from wiremote.runs.writer import json_text
 
@@ -98,42 +99,8 @@ def register(subparsers) -> None:
         metavar="N",
         help=f"paired runs per cell and cut, at least {MIN_REPEATS} (default {DEFAULT_REPEATS})",
     )
-    p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="base override; repeatable",
-    )
-    p.add_argument("--seed", type=SEED, help="base seed the runs' seeds are derived from")
-    p.add_argument(
-        "--duration",
-        type=DURATION_S,
-        metavar="SECONDS",
-        help="length of each run (default the config's, 30 s)",
-    )
-    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
-    p.add_argument(
-        "--scheduler",
-        metavar="ADDRESS",
-        help="run on this Dask distributed scheduler (tcp://host:8786) instead; needs wiremote[cluster]",
-    )
-    p.add_argument(
-        "--out",
-        type=out_dir,
-        required=True,
-        metavar="DIR",
-        help="map directory (map.csv, heatmaps, results.csv)",
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bar on stderr (default: when stderr is a terminal)",
-    )
+    add_batch_options(p)
+    add_batch_output_options(p, "map directory (map.csv, heatmaps, results.csv)")
     p.set_defaults(func=cmd_map)
 
 

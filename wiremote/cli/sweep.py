@@ -10,6 +10,42 @@ from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
 from wiremote.runs.writer import json_text
 
 
+def add_batch_options(p: argparse.ArgumentParser) -> None:
+    """What every batch of simulated runs takes (`sweep`, `map`): the base config, seed and length,
+    and where the runs go (local processes or a Dask scheduler)."""
+    p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="base override; repeatable",
+    )
+    p.add_argument("--seed", type=SEED, help="base seed the runs' seeds are derived from")
+    p.add_argument(
+        "--duration", type=DURATION_S, metavar="SECONDS", help="length of each run (default the config's)"
+    )
+    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on this Dask distributed scheduler (tcp://host:8786) instead; needs wiremote[cluster]",
+    )
+
+
+def add_batch_output_options(p: argparse.ArgumentParser, out_help: str) -> None:
+    """--out (required), --json and --progress of a batch of runs."""
+    p.add_argument("--out", type=out_dir, required=True, metavar="DIR", help=out_help)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: when stderr is a terminal)",
+    )
+
+
 def register(subparsers) -> None:
     """The `sweep` command."""
     p = subparsers.add_parser(
@@ -31,23 +67,7 @@ def register(subparsers) -> None:
         'for values with commas: \'links.controller_robot=["delay 5ms", "delay 50ms 40ms"]\'; repeatable',
     )
     p.add_argument("--repeats", type=REPEATS, default=3, metavar="N", help="runs per cell (default 3)")
-    p.add_argument("--config", metavar="FILE.toml", help="base configuration file (TOML)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="base override; repeatable",
-    )
-    p.add_argument("--seed", type=SEED, help="base seed the runs' seeds are derived from")
-    p.add_argument("--duration", type=DURATION_S, metavar="SECONDS", help="length of each run")
-    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
-    p.add_argument(
-        "--scheduler",
-        metavar="ADDRESS",
-        help="run on this Dask distributed scheduler (tcp://host:8786) instead; needs wiremote[cluster]",
-    )
+    add_batch_options(p)
     p.add_argument(
         "--paired",
         action="store_true",
@@ -60,16 +80,7 @@ def register(subparsers) -> None:
         metavar="NAME",
         help=f"column to summarise per cell, dotted (default {', '.join(DEFAULT_METRICS)}); repeatable",
     )
-    p.add_argument(
-        "--out", type=out_dir, required=True, metavar="DIR", help="sweep directory (results.csv, sweep.json)"
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bar on stderr (default: when stderr is a terminal)",
-    )
+    add_batch_output_options(p, "sweep directory (results.csv, sweep.json)")
     p.set_defaults(func=cmd_sweep)
 
 

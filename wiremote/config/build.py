@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from functools import partial
+from typing import Any
 
 import numpy as np
 
@@ -110,6 +111,23 @@ def camera_node(c: Config, start_ns: int, rng: np.random.Generator) -> CameraNod
     return CameraNode(params, rng, SyncParams(c["sync.fast_interval_ms"], 8, c["sync.interval_ms"]), start_ns)
 
 
+def _strategy_tuning(c: Config) -> dict[str, dict[str, Any]]:
+    """The optimiser's and ACP's tuning (sender.optimal.*, sender.acp.*), shared by both streams."""
+    return {
+        "optimal": dict(
+            step_ratio=c["sender.optimal.step_ratio"],
+            precision=c["sender.optimal.precision"],
+            max_probe_ms=c["sender.optimal.max_probe_ms"],
+            probe_fraction=c["sender.optimal.probe_fraction"],
+        ),
+        "acp": dict(
+            step_backlog=c["sender.acp.step_backlog"],
+            objective=c["sender.acp.objective"],
+            min_epoch_ms=c["sender.acp.min_epoch_ms"],
+        ),
+    }
+
+
 def strategy(c: Config) -> SendStrategy:
     """The send strategy of the wireless stream, from the sender.* keys."""
     return make_strategy(
@@ -118,17 +136,7 @@ def strategy(c: Config) -> SendStrategy:
         min_period_ms=c["sender.min_period_ms"],
         max_period_ms=c["sender.max_period_ms"],
         watchdog_ms=c["robot.command_timeout_ms"],
-        optimal=dict(
-            step_ratio=c["sender.optimal.step_ratio"],
-            precision=c["sender.optimal.precision"],
-            max_probe_ms=c["sender.optimal.max_probe_ms"],
-            probe_fraction=c["sender.optimal.probe_fraction"],
-        ),
-        acp=dict(
-            step_backlog=c["sender.acp.step_backlog"],
-            objective=c["sender.acp.objective"],
-            min_epoch_ms=c["sender.acp.min_epoch_ms"],
-        ),
+        **_strategy_tuning(c),
     )
 
 
@@ -144,17 +152,7 @@ def status_strategy(c: Config) -> SendStrategy | None:
         min_period_ms=c["status_sender.min_period_ms"],
         max_period_ms=c["status_sender.max_period_ms"],
         watchdog_ms=c["robot.command_timeout_ms"],
-        optimal=dict(
-            step_ratio=c["sender.optimal.step_ratio"],
-            precision=c["sender.optimal.precision"],
-            max_probe_ms=c["sender.optimal.max_probe_ms"],
-            probe_fraction=c["sender.optimal.probe_fraction"],
-        ),
-        acp=dict(
-            step_backlog=c["sender.acp.step_backlog"],
-            objective=c["sender.acp.objective"],
-            min_epoch_ms=c["sender.acp.min_epoch_ms"],
-        ),
+        **_strategy_tuning(c),
     )
 
 
