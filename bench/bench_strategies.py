@@ -7,8 +7,9 @@ The figure is the receiver's true mean peak age (`metrics.age_summary`) of the
 messages sent in the second half of 60 s, averaged over seeds; the references are
 the queue's theory (D/M/1 closed form; finite buffers by a long run of the link
 model at fixed periods, see tests/nodes/test_strategies.py) and, in the simulator,
-the best fixed period in the same simulator (its stage link also carries the
-clock-sync requests). Converged: the end of the first 5 s window after which 80% of
+the best fixed period in the same simulator (for reference: the bounds are the
+theory's; the stage link carries the stream alone, the controller measuring the
+robot's clock on its echoes). Converged: the end of the first 5 s window after which 80% of
 the later windows' period + delay are within 10% of the optimum (median over seeds;
 inf: never).
 
@@ -42,9 +43,9 @@ LINKS = {
 ACP_BOUND = 0.10
 # The best fixed period in the simulator, same measure (seeds 1-4): tests/nodes/test_strategies.py.
 SIM_FIXED_MS = {
-    "service const 10ms limit 2": 22.00,
-    "service exp 10ms limit 5": 32.22,
-    "service exp 10ms": 32.68,
+    "service const 10ms limit 2": 20.00,
+    "service exp 10ms limit 5": 31.70,
+    "service exp 10ms": 31.93,
 }
 PURE_SEEDS = range(1, 13)
 SIM_SEEDS = (1, 2, 3, 4)
@@ -131,7 +132,7 @@ def main() -> None:
                 f"| simulator | `{name}` | `{profile}` | {mean_ms:.2f} (worst seed {worst_ms:.2f}) | "
                 f"{theory_ms}; best fixed {fixed_ms} | "
                 f"{_pct(mean_ms, theory_ms)}; {_pct(mean_ms, fixed_ms)} | "
-                f"±{bound:.0%} of best fixed: {'met' if mean_ms <= fixed_ms * (1 + bound) else 'not met'} | "
+                f"±{bound:.0%}: {'met' if mean_ms <= theory_ms * (1 + bound) else 'not met'} | "
                 f"{conv_s:.1f} s |"
             )
     took_s = time.perf_counter() - t0

@@ -64,10 +64,10 @@ def test_a_small_map_end_to_end_and_its_resumption(mapped, capsys):
     margins = [c["margin_mm"] for c in first["cells"]]
     assert margins == [0.0] * 4  # identical runs of the two cuts
     deviations = [[k["deviation_rms_mm"]["mean"] for k in c["cuts"]] for c in first["cells"]]
-    expected = (3.996207852895586, 4.3623984423793, 4.2358775581911186, 4.926361543234615)
+    expected = (3.996207852895586, 4.358441369474643, 4.2358775581911186, 4.920254800371788)
     assert deviations == [[d, d] for d in expected]
     ratios = [[k["progress_ratio"]["mean"] for k in c["cuts"]] for c in first["cells"]]
-    expected = (0.9870951658834165, 0.9851696948440563, 0.9869120736057481, 0.9834689348787687)
+    expected = (0.9870951658834165, 0.9848559874812688, 0.9869120736057481, 0.9855266322646714)
     assert ratios == [[r, r] for r in expected]
 
     with open(out / "map.csv", newline="") as f:

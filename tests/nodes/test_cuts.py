@@ -666,3 +666,30 @@ def test_a_status_with_mismatched_echo_lists_is_not_fatal():
     bad = RobotStatus(0, 100, (AppliedCommand(-1, 50, 0.0, 0.0),), (1, 2, 3), (5,))
     c.handle_message("robot", bad, 1_000)  # must not raise
     assert c.history.starts  # the applied part was still taken
+
+
+def test_the_stage_streams_echoes_stand_in_for_clock_sync_requests():
+    p = start(5)
+    c = p.controller
+    capture = 20 * MS + CAMERA_OFF_NS
+    c.handle_message("camera", Observation(0, capture, capture, *OBSERVED), 35 * MS)
+    c.handle_timer(35 * MS)
+    p.drain(c)
+    # The robot took stage message 0 at 38 ms and named it in its status of 40 ms, which
+    # arrived at 42 ms: t1..t4 = 35, 38, 40, 42 ms, a round trip of 7 ms less the 2 ms held.
+    c.handle_message("robot", status(4, 40 * MS, echoes=((0, 38 * MS),)), 42 * MS)
+    c.handle_timer(45 * MS)
+    p.drain(c)
+    c.handle_timer(50 * MS)  # both sync slots are due (sync.fast_interval_ms)
+    out, events = p.drain(c)
+    # No request to the robot: the echo was the exchange. Its sample joins the filter, which
+    # keeps the start's 4 ms exchange as the least delayed: the offset stays exact.
+    assert [(peer, type(m)) for peer, m in out] == [("camera", SyncRequest)]
+    assert events == [ev.ClockSample(50 * MS, "robot", ROBOT_OFF_NS, 5 * MS)]
+    assert len(c.peer_clocks["robot"].samples) == 2
+    # A slot with no echo since the last one falls back to a request.
+    c.handle_timer(55 * MS)
+    p.drain(c)
+    c.handle_timer(100 * MS)
+    out, _ = p.drain(c)
+    assert ("robot", SyncRequest) in [(peer, type(m)) for peer, m in out]

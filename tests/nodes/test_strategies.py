@@ -444,31 +444,30 @@ def test_status_stream_strategies_on_a_queueing_reverse_link(name):
     assert got["status"]["mean_period_ms"] != 10.0
     assert got["stage_stream"]["delivered"] > 0.99 * got["stage_stream"]["sent"]
     # Pinned (seed 7, 20 s, from the 10 ms tick; D/M/1 optimum of S = 4 ms: 12.59 ms).
-    pinned = {"optimal": 13.270919636212623, "acp": 13.508019383428822}
+    pinned = {"optimal": 13.336941090605428, "acp": 13.362790186684073}
     assert got["status"]["mean_peak_age_ms"] == pinned[name]
 
 
 # The same table in the whole simulator: 60 s from 10 ms, reverse link `delay 0ms`,
 # true mean peak age of the stage stream's messages sent in the second half, mean
-# over seeds 1-4. Two references: the queue's theory (TARGETS), and the best fixed
-# period in the same simulator (SIM_FIXED_OPTIMUM_MS: a sweep of fixed periods
-# 10·1.1^k ms, k = 0..8, same seeds and measure), which is what any sender can reach
-# there: the stage link also carries the controller's clock-sync requests (every
-# 500 ms, each served like a stage message), and the echoed delays are converted
-# through the synchronised clock, whose offset estimate the queue biases by a few ms.
+# over seeds 1-4, against the queue's theory (TARGETS). The stage link carries the
+# stream alone after the first 0.3 s: the controller measures the robot's clock on the
+# stream's echoes (Node._stream_exchange), so no clock-sync request queues behind it.
+# For reference, the best fixed period in the same simulator (SIM_FIXED_OPTIMUM_MS: a
+# sweep of fixed periods 10·1.1^k ms, k = 0..8, same seeds and measure).
 SIM_SEEDS = (1, 2, 3, 4)
 SIM_FIXED_OPTIMUM_MS = {  # (period ms, mean peak age ms)
-    "service const 10ms limit 2": (11.0, 22.00),
-    "service exp 10ms limit 5": (16.1, 32.22),
-    "service exp 10ms": (17.7, 32.68),
+    "service const 10ms limit 2": (10.0, 20.00),
+    "service exp 10ms limit 5": (16.1, 31.70),
+    "service exp 10ms": (16.1, 31.93),
 }
 SIM_PINNED_PEAK_MS = {
-    ("optimal", "service const 10ms limit 2"): 21.998,
-    ("optimal", "service exp 10ms limit 5"): 33.599,
-    ("optimal", "service exp 10ms"): 33.997,
-    ("acp", "service const 10ms limit 2"): 22.696,
-    ("acp", "service exp 10ms limit 5"): 33.766,
-    ("acp", "service exp 10ms"): 34.386,
+    ("optimal", "service const 10ms limit 2"): 21.0,
+    ("optimal", "service exp 10ms limit 5"): 33.813,
+    ("optimal", "service exp 10ms"): 32.105,
+    ("acp", "service const 10ms limit 2"): 21.551,
+    ("acp", "service exp 10ms limit 5"): 33.303,
+    ("acp", "service exp 10ms"): 33.798,
 }
 
 
@@ -494,21 +493,23 @@ def test_true_peak_age_in_the_simulator(name, profile):
     _, fixed_ms = SIM_FIXED_OPTIMUM_MS[profile]
     print(f"{name} on {profile} (simulator): {peak_ms:.3f} ms; theory {target_ms}, best fixed {fixed_ms}")
     assert round(peak_ms, 3) == SIM_PINNED_PEAK_MS[(name, profile)]
-    if abs(peak_ms / fixed_ms - 1) > rel:
+    if peak_ms > target_ms * (1 + rel):  # as bench/bench_strategies.py judges it
         pytest.xfail(
-            f"{name} on {profile} (simulator): {peak_ms:.2f} ms, more than {rel:.0%} above the best "
-            f"fixed period's {fixed_ms} ms (theory {target_ms} ms)"
+            f"{name} on {profile} (simulator): {peak_ms:.2f} ms, more than {rel:.0%} above the theory's "
+            f"{target_ms} ms (best fixed period in the simulator: {fixed_ms} ms)"
         )
 
 
 def test_the_simulators_best_fixed_period():
-    # One seed of SIM_FIXED_OPTIMUM_MS's sweep on D/M/1, around its optimum: the stage link's
-    # other traffic puts each fixed period 1-4% above the theory (16.1 ms: 31.58, 17.7 ms:
-    # 31.46, 19.5 ms: 31.65). Seed 1 alone ranks 16.1 ms first; the mean of 4 seeds 17.7 ms.
+    # One seed of SIM_FIXED_OPTIMUM_MS's sweep on D/M/1, around its optimum: with the stream
+    # alone on the stage link, each fixed period is the D/M/1 theory's period + delay within
+    # the noise of 30 s of one seed (here −0.9%, +0.1%, −0.7%). Clock-sync requests on the
+    # same link put them 1-4% above (16.1 ms: 32.086, 17.7 ms: 32.553, 19.5 ms: 32.689).
     profile = "service exp 10ms"
     periods_ms = (10 * 1.1**5, 10 * 1.1**6, 10 * 1.1**7)
     costs = [
         sim_stage_peak_ms(["sender.strategy=fixed", f"sender.period_ms={p}"], profile, 1) for p in periods_ms
     ]
-    assert [round(c, 3) for c in costs] == [32.086, 32.553, 32.689]
-    assert all(c > dm1_delay_ms(p, 10.0) + p for c, p in zip(costs, periods_ms, strict=True))
+    assert [round(c, 3) for c in costs] == [31.263, 31.592, 32.048]
+    theory_ms = [dm1_delay_ms(p, 10.0) + p for p in periods_ms]
+    assert all(abs(c / t - 1) < 0.01 for c, t in zip(costs, theory_ms, strict=True))

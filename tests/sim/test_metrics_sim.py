@@ -48,9 +48,9 @@ def test_progress_tells_apart_what_deviation_does_not_on_the_square():
         }.items()
     }
     assert ratio == {
-        "robot": 0.985322099811796,
-        "controller": 0.7755677049870161,
-        "literal 1": 0.2757593732038588,
+        "robot": 0.9853892461935317,
+        "controller": 0.8757072454903516,
+        "literal 1": 0.1705539737296313,
     }
 
 
@@ -63,10 +63,13 @@ def test_a_lost_message_counts_in_period_plus_delay(sim):
     s = summary["sender"]
     assert s["mean_period_ms"] == 10.0 and s["mean_delay_ms"] == 5.0
     assert s["period_plus_delay_ms"] == pytest.approx(5 + 10 / 0.7, rel=0.02)
-    assert s["period_plus_delay_ms"] == 19.30004777830865  # pinned (seed 1, 120 s)
+    # Pinned (seed 1, 120 s) to 1e-9 ms: the figure is a sum of 8000 floats, whose last bits
+    # depend on the order of summation.
+    assert round(s["period_plus_delay_ms"], 9) == 19.304659498
     stage = summary["streams"]["stage"]
-    assert (stage["sent"], stage["delivered"], stage["lost"]) == (11974, 8373, 3601)
-    assert stage["mean_peak_age_ms"] == s["period_plus_delay_ms"]  # in order: they agree
+    assert (stage["sent"], stage["delivered"], stage["lost"]) == (11974, 8371, 3603)
+    # In order, they agree (two sums of the same terms, in another order: to the last bits).
+    assert stage["mean_peak_age_ms"] == pytest.approx(s["period_plus_delay_ms"], rel=1e-12)
 
 
 def test_a_lossless_fifo_stream_has_peak_age_period_plus_delay_exactly(sim):

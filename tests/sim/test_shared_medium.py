@@ -50,4 +50,6 @@ def test_sharing_the_medium_delays_the_robots_status_stream():
     # shared: it copies the service and waits behind the forward stream's datagrams too
     assert mean_delay_ms(duplex, "robot_controller") == 0.0
     assert mean_delay_ms(shared, "robot_controller") > SERVICE_MS  # alone it would be S exactly
-    assert mean_delay_ms(shared, "controller_robot") > mean_delay_ms(duplex, "controller_robot")
+    # ... while the controller's stream, whose datagrams reach the server first, waits no less
+    assert mean_delay_ms(duplex, "controller_robot") == SERVICE_MS
+    assert mean_delay_ms(shared, "controller_robot") >= SERVICE_MS

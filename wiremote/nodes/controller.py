@@ -149,6 +149,11 @@ class ControllerNode(Node):
 
     def _on_status(self, status: RobotStatus, now_ns: int) -> None:
         clock = self.peer_clocks["robot"]
+        # Each echo is a four-timestamp exchange: the stage stream measures the clock.
+        for echo_seq, received_ns in zip(status.echo_seqs, status.echo_received_ns, strict=False):
+            sent = self._sent_ns.get(echo_seq)
+            if sent is not None:
+                self._stream_exchange("robot", sent, received_ns, status.sent_ns, now_ns)
         if not clock.synced:
             return
         if self.echo_status:

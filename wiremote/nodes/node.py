@@ -102,6 +102,9 @@ class Node:
         self.peer_clocks = {peer: PeerClock() for peer in sync_peers}
         self._sync_due_ns = dict.fromkeys(sync_peers, start_ns)
         self._sync_requests: dict[str, dict[int, int]] = {peer: {} for peer in sync_peers}
+        # The least-delayed exchange a stream gave since the last sync slot, per peer:
+        # (delay, t1, t2, t3, t4). It stands in for that slot's SyncRequest.
+        self._stream_samples: dict[str, tuple[int, int, int, int, int]] = {}
 
     # --- outputs --------------------------------------------------------------
     def take_outgoing(self) -> list[tuple[str, Message]]:
@@ -134,12 +137,19 @@ class Node:
         for peer, due in self._sync_due_ns.items():
             if now_ns < due:
                 continue
-            seq = self._next_seq("sync")
-            pending = self._sync_requests[peer]
-            pending[seq] = now_ns
-            if len(pending) > 16:  # replies that never came
-                del pending[min(pending)]
-            self._outgoing.append((peer, SyncRequest(seq, now_ns)))
+            stream_sample = self._stream_samples.pop(peer, None)
+            if stream_sample is not None:
+                # A stream already carried four timestamps both ways: no request, so
+                # that a queued link carries the stream alone.
+                _, t1, t2, t3, t4 = stream_sample
+                self._add_clock_sample(peer, t1, t2, t3, t4, now_ns)
+            else:
+                seq = self._next_seq("sync")
+                pending = self._sync_requests[peer]
+                pending[seq] = now_ns
+                if len(pending) > 16:  # replies that never came
+                    del pending[min(pending)]
+                self._outgoing.append((peer, SyncRequest(seq, now_ns)))
             fast = len(self.peer_clocks[peer].samples) < self.sync.fast_samples
             interval = self.sync.fast_interval_ms if fast else self.sync.interval_ms
             self._sync_due_ns[peer] = now_ns + int(interval * 1e6)
@@ -160,12 +170,30 @@ class Node:
             if t1 is None or t1 != message.request_sent_ns:
                 self._events.append(ev.Rejected(now_ns, "unexpected", f"sync reply {message.request_seq}"))
                 return True
-            clock = self.peer_clocks[peer]
-            clock.add_sample(t1, message.request_received_ns, message.sent_ns, now_ns)
-            delay = (now_ns - t1) - (message.sent_ns - message.request_received_ns)
-            self._events.append(ev.ClockSample(now_ns, peer, int(clock.offset_ns(now_ns)), delay))
+            self._add_clock_sample(peer, t1, message.request_received_ns, message.sent_ns, now_ns, now_ns)
             return True
         return False
+
+    def _add_clock_sample(self, peer: str, t1: int, t2: int, t3: int, t4: int, now_ns: int) -> None:
+        clock = self.peer_clocks[peer]
+        clock.add_sample(t1, t2, t3, t4)
+        delay = (t4 - t1) - (t3 - t2)
+        self._events.append(ev.ClockSample(now_ns, peer, int(clock.offset_ns(now_ns)), delay))
+
+    def _stream_exchange(self, peer: str, t1: int, t2: int, t3: int, t4: int) -> None:
+        """A stream message we sent at t1 (ours), that the peer received at t2 and echoed
+        in a message it sent at t3 (its clock), reached us at t4: a clock sample for free.
+
+        Of those since the last sync slot, the least-delayed is kept (the NTP clock
+        filter's idea: it saw the least queueing, so the least asymmetry)."""
+        if peer not in self._sync_due_ns:
+            return
+        delay = (t4 - t1) - (t3 - t2)
+        if delay < 0 or t4 < t1:
+            return
+        best = self._stream_samples.get(peer)
+        if best is None or delay < best[0]:
+            self._stream_samples[peer] = (delay, t1, t2, t3, t4)
 
     def _reject(self, now_ns: int, reason: str, detail: str) -> None:
         self._events.append(ev.Rejected(now_ns, reason, detail))
@@ -176,5 +204,6 @@ class Node:
         if peer in self.peer_clocks:
             self.peer_clocks[peer] = PeerClock()
             self._sync_requests[peer].clear()
+            self._stream_samples.pop(peer, None)
             self._sync_due_ns[peer] = now_ns
         self._events.append(ev.PeerRestarted(now_ns, peer))
