@@ -57,6 +57,7 @@ from wiremote.nodes.messages import (
     TargetedPose,
     WheelCommand,
 )
+from wiremote.nodes.strategies import FixedPeriod
 
 MS = 1_000_000
 CAMERA_OFF_NS = 3_000 * MS  # camera clock − controller clock
@@ -693,3 +694,22 @@ def test_the_stage_streams_echoes_stand_in_for_clock_sync_requests():
     c.handle_timer(100 * MS)
     out, _ = p.drain(c)
     assert ("robot", SyncRequest) in [(peer, type(m)) for peer, m in out]
+
+
+def test_an_echo_that_changes_the_period_moves_the_next_send():
+    class HalvedOnEcho(FixedPeriod):
+        def on_echo(self, seq, delay_ns, now_ns):
+            assert self._deadline_ns is not None
+            self.period_ns //= 2
+            self._deadline_ns -= self.period_ns
+
+    p = start(5)
+    c = p.controller
+    c.strategy = HalvedOnEcho(10.0)
+    capture = 20 * MS + CAMERA_OFF_NS
+    c.handle_message("camera", Observation(0, capture, capture, *OBSERVED), 35 * MS)
+    c.handle_timer(35 * MS)
+    p.drain(c)
+    assert c.next_timer_ns() == 45 * MS
+    c.handle_message("robot", status(4, 38 * MS, echoes=((0, 37 * MS),)), 38 * MS)
+    assert c.next_timer_ns() == 40 * MS  # the strategy's new deadline, not the one read at 35 ms

@@ -383,7 +383,7 @@ ACP_REL = 0.10
 SEEDS = range(1, 13)
 PINNED_PEAK_MS = {
     ("optimal", "service const 10ms limit 2"): 20.0,
-    ("optimal", "service exp 10ms limit 5"): 32.088,
+    ("optimal", "service exp 10ms limit 5"): 32.275,
     ("optimal", "service exp 10ms"): 32.21,
     ("acp", "service const 10ms limit 2"): 21.502,
     ("acp", "service exp 10ms limit 5"): 32.637,
@@ -462,12 +462,12 @@ SIM_FIXED_OPTIMUM_MS = {  # (period ms, mean peak age ms)
     "service exp 10ms": (16.1, 31.93),
 }
 SIM_PINNED_PEAK_MS = {
-    ("optimal", "service const 10ms limit 2"): 21.0,
-    ("optimal", "service exp 10ms limit 5"): 33.813,
-    ("optimal", "service exp 10ms"): 32.105,
-    ("acp", "service const 10ms limit 2"): 21.551,
-    ("acp", "service exp 10ms limit 5"): 33.303,
-    ("acp", "service exp 10ms"): 33.798,
+    ("optimal", "service const 10ms limit 2"): 20.0,
+    ("optimal", "service exp 10ms limit 5"): 32.335,
+    ("optimal", "service exp 10ms"): 32.102,
+    ("acp", "service const 10ms limit 2"): 21.682,
+    ("acp", "service exp 10ms limit 5"): 32.933,
+    ("acp", "service exp 10ms"): 33.959,
 }
 
 

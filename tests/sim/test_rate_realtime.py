@@ -46,9 +46,9 @@ def test_queueing_delay_of_a_rate_limited_link_agrees_with_real_time(tmp_path):
     simulated = run_sim(*QUEUED, duration_s=DURATION_S)["links"]["controller_robot"]
     # Pinned (deterministic): ~9 serialisations of queue ahead of each datagram; the
     # full queue drops what the rate cannot carry.
-    assert simulated["delay_ms"]["mean"] == pytest.approx(108.73, abs=0.01)
+    assert simulated["delay_ms"]["mean"] == pytest.approx(106.70, abs=0.01)
     assert simulated["delay_ms"]["p50"] == pytest.approx(113.88, abs=0.01)
-    assert simulated["datagrams"] == 594 and simulated["dropped"] == {"limit": 96}
+    assert simulated["datagrams"] == 580 and simulated["dropped"] == {"limit": 84}
     real = realtime_link(tmp_path, QUEUED, DURATION_S)
     for stat in ("mean", "p50"):
         assert real["delay_ms"][stat] == pytest.approx(simulated["delay_ms"][stat], rel=0.25), stat

@@ -189,6 +189,9 @@ class ControllerNode(Node):
             sent = self._sent_ns.get(echo_seq)
             if sent is not None:
                 self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
+        if self._stream_due_ns is not None and status.echo_seqs:
+            # An echo may change the period, and with it the next deadline (as the robot's does).
+            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
         if self._learns:
             self._learn(now_ns)
 

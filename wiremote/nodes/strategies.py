@@ -351,7 +351,9 @@ class PeriodDelayOptimiser(_VariablePeriod):
       `trusted_samples` delays is probed again (one transient can mislead), first
       of all while the leader loses messages: a finite buffer that drops makes
       every shorter period cost about the same, and only a longer one leads off
-      that plateau.
+      that plateau. While the leader loses messages, a longer probe is also not
+      cut short as worse before `trusted_samples` delays: one busy period of the
+      full buffer it starts from could otherwise condemn it for the whole run.
     - **Recovery from a queue.** At a period shorter than the link's service time
       the delay rises without bound. A significant rising trend (at the start, or
       at the leader when the link got slower) drops every estimate and starts
@@ -476,7 +478,11 @@ class PeriodDelayOptimiser(_VariablePeriod):
         cost = pooled.cost(period_ms)
         hw = pooled.cost_half_width(period_ms, p.confidence_z)
         lead_cost, lead_hw = self.cost_ms(self.leader), self._half_width_ms(self.leader)
-        worse = cost - hw > lead_cost + lead_hw
+        # While the leader loses messages (a finite buffer's plateau), the longer probe is the
+        # way off it, and cheap: it is not judged worse on a few autocorrelated delays.
+        losing = self._estimates[self.leader].gap_mean() > 1.01
+        hasty = losing and self.index > self.leader and n < p.trusted_samples
+        worse = cost - hw > lead_cost + lead_hw and not hasty
         elapsed_ms = (now_ns - self._segment_start_ns) * 1e-6
         better = cost + hw < lead_cost - lead_hw
         if worse or better or hw <= p.precision * cost or n >= p.max_samples or elapsed_ms >= p.max_probe_ms:
