@@ -10,21 +10,19 @@ import argparse
 import asyncio
 import contextlib
 import logging
-import math
 import signal
 import sys
-from collections.abc import Callable, Coroutine
+from collections.abc import Coroutine
 from pathlib import Path
 from types import FrameType
-from typing import Any, NoReturn
+from typing import Any
 
+from netem.argtypes import EXIT_USAGE, bounded_float, bounded_int, one_line_errors
 from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
 from netem.profile import ProfileError, parse_profile, propagation
 from netem.proxy import MAX_UDP_PAYLOAD_BYTES, Address, ProxyConfig, UdpProxy
 from netem.scheduler import DEFAULT_SPIN_NS
 from netem.traces import TraceError, read_bounded_text
-
-EXIT_USAGE = 2
 
 # Bounds of the command-line numbers, checked where they are parsed.
 MAX_SEED = 2**63  # exclusive: numpy's SeedSequence takes any int >= 0, the config keeps int64
@@ -82,52 +80,7 @@ def _address(text: str) -> Address:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def bounded_int(low: int, high: int) -> Callable[[str], int]:
-    """An argparse type: a decimal integer in [low, high]."""
-
-    def parse(text: str) -> int:
-        stripped = text.strip()
-        digits = stripped.removeprefix("-")
-        if not (digits.isascii() and digits.isdigit()) or len(digits) > 30:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-        value = int(stripped)
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"expected an integer in [{low}, {high}], got {text!r}")
-        return value
-
-    return parse
-
-
-def bounded_float(low: float, high: float, low_open: bool = True) -> Callable[[str], float]:
-    """An argparse type: a finite number in (low, high] (or [low, high]), ASCII decimal; never NaN or inf."""
-
-    def parse(text: str) -> float:
-        try:
-            if not text.isascii() or "_" in text:  # float() also takes ١٢, full-width digits and 1_0
-                raise ValueError(text)
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        above = value > low if low_open else value >= low
-        if not (math.isfinite(value) and above and value <= high):
-            bounds = f"{'(' if low_open else '['}{low:g}, {high:g}]"
-            raise argparse.ArgumentTypeError(f"expected a number in {bounds}, got {text!r}")
-        return value
-
-    return parse
-
-
 _positive_float = bounded_float(0.0, MAX_DURATION_S)
-
-
-def one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Make `parser` report bad arguments on one stderr line (exit 2), not usage + error."""
-
-    def error(message: str) -> NoReturn:
-        parser.exit(EXIT_USAGE, f"{parser.prog}: {message} (see --help)\n")
-
-    parser.error = error  # type: ignore[method-assign]  # argparse offers no hook but overriding error
-    return parser
 
 
 def read_control_token(path: str) -> str:

@@ -47,7 +47,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
-from netem.cli import bounded_int, one_line_errors
+from netem.argtypes import bounded_int, one_line_errors
 from netem.proxy import Address, RateLimitedLog
 from services.args import address
 from wiremote.config.schema import Config

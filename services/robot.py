@@ -35,7 +35,7 @@ import threading
 import time
 from collections import deque
 
-from netem.cli import bounded_int
+from netem.argtypes import bounded_int
 from netem.proxy import Address
 from netem.scheduler import lower_timer_slack
 from services.base import (

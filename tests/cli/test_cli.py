@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -114,3 +115,19 @@ def test_reverse_link_takes_the_forward_profile_when_not_given(capsys):
     )
     links = json.loads(capsys.readouterr().out)["links"]
     assert links["robot_controller"]["delay_ms"]["p50"] == pytest.approx(7.0, abs=0.01)
+
+
+def test_sim_imports_only_what_it_runs():
+    # `wiremote sim` parses with its own parser alone: its start imports none of the other
+    # commands' modules (asyncio, the proxy, the services, the sweep, the figures).
+    others = ("asyncio", "netem.proxy", "services", "wiremote.analysis.sweep", "wiremote.analysis.figures")
+    code = (
+        "import sys\nfrom wiremote.cli.main import main\n"
+        "main(['sim', '--duration', '1', '--set', 'warmup_s=0.5', '--json'])\n"
+        f"print(sorted(m for m in {others!r} if m in sys.modules))"
+    )
+    env = {**os.environ, "WIREMOTE_CACHE_DIR": "off"}
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    lines = result.stdout.splitlines()
+    assert json.loads(lines[0])["duration_s"] == 1.0, result
+    assert lines[1:] == ["[]"], result

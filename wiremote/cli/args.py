@@ -12,8 +12,7 @@ import os
 from collections.abc import Callable
 from typing import Any
 
-from netem.cli import bounded_float, bounded_int, one_line_errors
-from wiremote.analysis.sweep import MAX_REPEATS
+from netem.argtypes import bounded_float, bounded_int, one_line_errors
 from wiremote.config.schema import DAY_S, INT64_MAX
 
 __all__ = [
@@ -32,7 +31,16 @@ MAX_SPIN_US = 1_000_000  # a robot tick's busy-wait: at most its longest period 
 
 SEED = bounded_int(0, INT64_MAX)  # as the `seed` key
 DURATION_S = bounded_float(0.0, DAY_S)  # as the `duration_s` key: (0, a day]
-REPEATS = bounded_int(1, MAX_REPEATS)
+
+
+def REPEATS(text: str) -> int:  # noqa: N802  # an argparse type, named as the others
+    """An argparse type: runs per cell, 1 to the sweep's MAX_REPEATS (looked up on use: the sweep's
+    module is imported only by the commands that sweep, not by every start of the command line)."""
+    from wiremote.analysis.sweep import MAX_REPEATS
+
+    return bounded_int(1, MAX_REPEATS)(text)
+
+
 JOBS = bounded_int(1, MAX_JOBS)
 WAIT_S = bounded_float(0.0, DAY_S)  # collect --timeout: (0, a day]
 AGE_S = bounded_float(0.0, DAY_S, low_open=False)  # collect --since-s: [0, a day]

@@ -10,13 +10,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from netem.cli import bounded_int
-from netem.cli import register as register_netem_commands
+from netem.argtypes import bounded_int
 from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
 from wiremote.config.resolution import resolve
 from wiremote.config.schema import Config, ConfigError, default_toml, json_schema
 from wiremote.runs.writer import json_text
-from wiremote.wire.keys import KeyMissing, load_key
 
 EXIT_USAGE = 2
 
@@ -87,6 +85,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from services.run import run
+    from wiremote.wire.keys import KeyMissing, load_key
 
     config = load_config(args)
     metrics_base_port = getattr(args, "metrics_base_port", None)
@@ -189,7 +188,10 @@ class _VersionAction(argparse._VersionAction):
         super().__call__(parser, namespace, values, option_string)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser, every command in it; `only="sim"`: that command alone, whose
+    start then imports none of the other commands' modules (asyncio, the proxy, the services,
+    the sweep and the figures), which would cost a short simulation more than its loop."""
     parser = argparse.ArgumentParser(
         prog="wiremote",
         description="Where to place the control of a camera-observed robot reached over a wireless link: "
@@ -205,13 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_options(sim)
     sim.set_defaults(func=cmd_sim)
-    _register_services(subparsers)
-    register_netem_commands(subparsers)
-    from wiremote.cli import map, report, sweep
+    if only != "sim":
+        from netem.cli import register as register_netem_commands
+        from wiremote.cli import map, report, sweep
 
-    sweep.register(subparsers)
-    map.register(subparsers)
-    report.register(subparsers, add_run_options)
+        _register_services(subparsers)
+        register_netem_commands(subparsers)
+        sweep.register(subparsers)
+        map.register(subparsers)
+        report.register(subparsers, add_run_options)
     one_line_errors(parser)
     for sub in subparsers.choices.values():
         bound_numbers(sub)
@@ -234,7 +238,9 @@ def complete(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    completing = argv is None and "_ARGCOMPLETE" in os.environ  # completion needs every command
+    parser = build_parser("sim" if words[:1] == ["sim"] and not completing else None)
     if argv is None:  # a shell's completion request comes through the environment, for sys.argv
         complete(parser)
     args = parser.parse_args(argv)
