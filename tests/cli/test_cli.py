@@ -131,3 +131,16 @@ def test_sim_imports_only_what_it_runs():
     lines = result.stdout.splitlines()
     assert json.loads(lines[0])["duration_s"] == 1.0, result
     assert lines[1:] == ["[]"], result
+
+
+def test_sim_keeps_only_its_latest_run(capsys):
+    # The last run's records outlive `cmd_sim` (freeing them costs more than the process's end
+    # does), but a caller that runs `main` again and again holds one run, not all of them.
+    from wiremote.cli import main as cli_main
+
+    module = sys.modules[cli_main.__module__]
+    for seed in ("1", "2"):
+        assert main(["sim", "--duration", "2", "--set", "warmup_s=1", "--seed", seed, "--json"]) == 0
+    (kept,) = module._last_run
+    assert kept.config["seed"] == 2
+    capsys.readouterr()

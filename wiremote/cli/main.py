@@ -18,6 +18,12 @@ from wiremote.runs.writer import json_text
 
 EXIT_USAGE = 2
 
+# The last simulated run's records, kept until the process ends: freeing its hundreds of
+# thousands of events one by one when `cmd_sim` returns takes longer than the summary's
+# arithmetic, and the process's end releases them at once. One run at most (a caller that
+# runs `main` many times keeps only its latest).
+_last_run: list = []
+
 
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     """The options shared by run, sim and soak (DESIGN.md §3)."""
@@ -71,6 +77,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     result = simulate(config, keep_events=True, wall_clock=time.perf_counter)
     gc.freeze()
     gc.enable()
+    _last_run[:] = [result]
     summary = sim_summary(result)
     if args.out:
         write_sim_run(args.out, result, summary)
