@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path as FilePath
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import ArrayLike, NDArray
 
 from netem.traces import read_bounded_text
@@ -419,14 +420,20 @@ class ReferencePath:
         reach = min(reach, _EXTEND)
         offsets = np.arange(-reach, reach + 1)
         out = np.empty(len(xy), dtype=np.int64)
+        # Each point's candidates are one slice: rows of a sliding view (as in _window_choice).
+        xs_rows = sliding_window_view(xs_ext, len(offsets))
+        ys_rows = sliding_window_view(ys_ext, len(offsets))
         for start in range(0, len(xy), 8192):
             p = xy[start : start + 8192]
-            index = guess[start : start + 8192, None] + (offsets + _EXTEND)
-            dx = xs_ext[index] - p[:, 0, None]
-            dy = ys_ext[index] - p[:, 1, None]
-            out[start : start + 8192] = (
-                guess[start : start + 8192] + offsets[(dx * dx + dy * dy).argmin(axis=1)]
-            )
+            first_ext = guess[start : start + 8192] + (_EXTEND - reach)
+            d2 = xs_rows[first_ext]
+            d2 -= p[:, 0, None]
+            d2 *= d2
+            dy = ys_rows[first_ext]
+            dy -= p[:, 1, None]
+            dy *= dy
+            d2 += dy
+            out[start : start + 8192] = guess[start : start + 8192] + offsets[d2.argmin(axis=1)]
         return out % vertices if self.closed else np.clip(out, 0, vertices - 1)
 
     def _grid(self, vertices: int) -> tuple[float, float, float, int, int, NDArray[np.int64]]:
@@ -516,12 +523,21 @@ class ReferencePath:
         start_ext = (lo[rows] % vertices if self.closed else lo[rows]) + _EXTEND
         span = hi[rows] - lo[rows]
         offsets = np.arange(int(span.max()) + 1)
+        # Each row's candidates are one slice of the extended points: rows of a sliding view,
+        # gathered a row at a time (no index per candidate); the arithmetic in place, the same
+        # operations in the same order as dx * dx + dy * dy.
+        xs_rows = sliding_window_view(xs_ext, len(offsets))
+        ys_rows = sliding_window_view(ys_ext, len(offsets))
         for start in range(0, len(rows), 8192):
             r = rows[start : start + 8192]
-            index = start_ext[start : start + 8192, None] + offsets
-            dx = xs_ext[index] - xy[r, 0, None]
-            dy = ys_ext[index] - xy[r, 1, None]
-            d2 = dx * dx + dy * dy
+            first_ext = start_ext[start : start + 8192]
+            d2 = xs_rows[first_ext]
+            d2 -= xy[r, 0, None]
+            d2 *= d2
+            dy = ys_rows[first_ext]
+            dy -= xy[r, 1, None]
+            dy *= dy
+            d2 += dy
             d2[offsets > span[start : start + 8192, None]] = np.inf
             out[r] = lo[r] + d2.argmin(axis=1)
         return out
