@@ -227,29 +227,35 @@ class ReferencePath:
         # Exact solution on the segments either side of the vertex (two more each way: a polyline's
         # nearest point lies on a segment next to its nearest vertex, up to the sampling's rounding).
         offsets = np.arange(-2, 2)
-        seg_u = u[:, None] + offsets  # (n, 4) unwrapped segment indices
         segments = len(self.points_mm) - 1
-        if self.closed:
-            seg = seg_u % segments
-            lap_of = np.floor_divide(seg_u, segments)
-        else:
-            seg = np.clip(seg_u, 0, segments - 1)
-            lap_of = np.zeros_like(seg)
-        a = self.points_mm[seg]
-        d = self.points_mm[seg + 1] - a
-        seg2 = np.maximum((d * d).sum(axis=2), 1e-12)
-        f = np.clip(((xy[:, None, :] - a) * d).sum(axis=2) / seg2, 0.0, 1.0)
-        r = a + f[..., None] * d - xy[:, None, :]
-        d2 = (r * r).sum(axis=2)
-        best = d2.argmin(axis=1)
-        rows = np.arange(n)
-        seg_best = seg[rows, best]
-        s_mm = (
-            lap_of[rows, best] * self.length_mm
-            + self.s_mm[seg_best]
-            + f[rows, best] * np.sqrt(seg2[rows, best])
-        )
-        return s_mm, np.sqrt(d2[rows, best])
+        s_out, d_out = np.empty(n), np.empty(n)
+        # In blocks of points: their (block, 4, 2) temporaries are reused from one block to the
+        # next, where a whole run's would be fresh memory each (tens of MB of page faults).
+        for start in range(0, n, 8192):
+            p = xy[start : start + 8192, None, :]
+            seg_u = u[start : start + 8192, None] + offsets  # (block, 4) unwrapped segment indices
+            if self.closed:
+                seg = seg_u % segments
+                lap_of = np.floor_divide(seg_u, segments)
+            else:
+                seg = np.clip(seg_u, 0, segments - 1)
+                lap_of = np.zeros_like(seg)
+            a = self.points_mm[seg]
+            d = self.points_mm[seg + 1] - a
+            seg2 = np.maximum((d * d).sum(axis=2), 1e-12)
+            f = np.clip(((p - a) * d).sum(axis=2) / seg2, 0.0, 1.0)
+            r = a + f[..., None] * d - p
+            d2 = (r * r).sum(axis=2)
+            best = d2.argmin(axis=1)
+            rows = np.arange(len(best))
+            seg_best = seg[rows, best]
+            s_out[start : start + 8192] = (
+                lap_of[rows, best] * self.length_mm
+                + self.s_mm[seg_best]
+                + f[rows, best] * np.sqrt(seg2[rows, best])
+            )
+            d_out[start : start + 8192] = np.sqrt(d2[rows, best])
+        return s_out, d_out
 
     def _nearest_in_window(
         self, p: NDArray[np.float64], s_prev: float, window_mm: float, s_v: NDArray[np.float64], vertices: int
