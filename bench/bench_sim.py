@@ -104,21 +104,24 @@ def main() -> None:
         goal += f"; with the compiled build: {compiled_verdict} ({compiled_speed:.0f}×)"
     print(goal + ".")
     print(
-        "\nWhere the time goes (cProfile of the pure tree; `perf record --call-graph dwarf` of the"
-        " compiled one, `python -X importtime`): imports ≈ 0.2-0.3 s (numpy ≈ 0.1 s; the parser of"
-        " every command, which imports asyncio, the proxy and the services, ≈ 0.05 s), the summary ≈"
-        " 0.2 s, the rest the event loop, a flat profile. In the compiled build (netem's link model"
-        " included) about a sixth of the loop is making records in Python: the nodes' events"
-        " (NamedTuples) and messages (frozen dataclasses, which the wire codec reads by their"
-        " annotations), poses; the rest is the nodes' own work (the"
-        " controller's stage and status handling ≈ 40% of the samples, the robot's tick ≈ 10%), the"
-        " link model and the loop's dispatch. What stands between this and 1000× (0.6 s for the"
-        " whole process): the interpreter's start and imports alone take a third of that; the loop"
-        " would have to drop to ≈ 0.3 s, i.e. run without Python objects at all: native records in place of"
-        " NamedTuples and dataclasses (a codec that does not read annotations), native heaps and"
-        " queues, no dict-keyed dispatch by node name, and numpy out of the loop."
+        "\nWhere the time goes (cProfile of the pure tree; `perf record` of the compiled one,"
+        " `python -X importtime`), compiled build: imports ≈ 0.12 s (numpy ≈ 0.07 s; `sim` builds"
+        " its own parser alone and imports neither asyncio, the proxy, the services nor the sweep),"
+        " the summary ≈ 0.15 s (the monotonic path tracking of every robot tick ≈ 0.1 s of it),"
+        " the rest the event loop, a flat profile: the run's records are no longer freed one by"
+        " one at the end (≈ 0.06 s), the process's end releases them. In the loop about two"
+        " thirds of the samples are in the interpreter's runtime (allocating and freeing tuples,"
+        " floats and records, attribute and dict look-ups), not in compiled code: the nodes'"
+        " events (NamedTuples) and messages (frozen dataclasses, which the wire codec reads by"
+        " their annotations) are made in Python; the compiled code's own share is led by the"
+        " loop's dispatch, the prediction (step 3) and the controller's stage and status"
+        " handling. What stands between this and 1000× (0.6 s for the whole process): the"
+        " interpreter's start, imports and summary alone take ≈ 0.3 s of that; the loop would"
+        " have to drop from ≈ 1.6 s to ≈ 0.3 s, i.e. run without Python objects at all: native"
+        " records in place of NamedTuples and dataclasses (a codec that does not read"
+        " annotations), native heaps and queues, no dict-keyed dispatch by node name, numpy out"
+        " of the loop; and the summary's tracking would have to be native too."
     )
-
 
 if __name__ == "__main__":
     main()
