@@ -55,6 +55,8 @@ _GRID_CELL_MM = 4.0
 _GRID_MAX_CELLS = 250_000
 _GRID_MARGIN_MM = 40.0
 _COARSE_STEP = 16
+# Points per block of the vectorised searches: their temporaries stay small and are reused.
+_BLOCK_POINTS = 8192
 
 # A closed curve's (x, y) coordinates (mm) at parameters t in [0, 2π).
 Curve = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
@@ -231,9 +233,9 @@ class ReferencePath:
         s_out, d_out = np.empty(n), np.empty(n)
         # In blocks of points: their (block, 4, 2) temporaries are reused from one block to the
         # next, where a whole run's would be fresh memory each (tens of MB of page faults).
-        for start in range(0, n, 8192):
-            p = xy[start : start + 8192, None, :]
-            seg_u = u[start : start + 8192, None] + offsets  # (block, 4) unwrapped segment indices
+        for start in range(0, n, _BLOCK_POINTS):
+            p = xy[start : start + _BLOCK_POINTS, None, :]
+            seg_u = u[start : start + _BLOCK_POINTS, None] + offsets  # (block, 4) unwrapped segment indices
             if self.closed:
                 seg = seg_u % segments
                 lap_of = np.floor_divide(seg_u, segments)
@@ -249,12 +251,12 @@ class ReferencePath:
             best = d2.argmin(axis=1)
             rows = np.arange(len(best))
             seg_best = seg[rows, best]
-            s_out[start : start + 8192] = (
+            s_out[start : start + _BLOCK_POINTS] = (
                 lap_of[rows, best] * self.length_mm
                 + self.s_mm[seg_best]
                 + f[rows, best] * np.sqrt(seg2[rows, best])
             )
-            d_out[start : start + 8192] = np.sqrt(d2[rows, best])
+            d_out[start : start + _BLOCK_POINTS] = np.sqrt(d2[rows, best])
         return s_out, d_out
 
     def _nearest_in_window(
@@ -429,9 +431,9 @@ class ReferencePath:
         # Each point's candidates are one slice: rows of a sliding view (as in _window_choice).
         xs_rows = sliding_window_view(xs_ext, len(offsets))
         ys_rows = sliding_window_view(ys_ext, len(offsets))
-        for start in range(0, len(xy), 8192):
-            p = xy[start : start + 8192]
-            first_ext = guess[start : start + 8192] + (_EXTEND - reach)
+        for start in range(0, len(xy), _BLOCK_POINTS):
+            p = xy[start : start + _BLOCK_POINTS]
+            first_ext = guess[start : start + _BLOCK_POINTS] + (_EXTEND - reach)
             d2 = xs_rows[first_ext]
             d2 -= p[:, 0, None]
             d2 *= d2
@@ -439,7 +441,8 @@ class ReferencePath:
             dy -= p[:, 1, None]
             dy *= dy
             d2 += dy
-            out[start : start + 8192] = guess[start : start + 8192] + offsets[d2.argmin(axis=1)]
+            block = slice(start, start + _BLOCK_POINTS)
+            out[block] = guess[block] + offsets[d2.argmin(axis=1)]
         return out % vertices if self.closed else np.clip(out, 0, vertices - 1)
 
     def _grid(self, vertices: int) -> tuple[float, float, float, int, int, NDArray[np.int64]]:
@@ -468,10 +471,10 @@ class ReferencePath:
         coarse_norm2 = (coarse * coarse).sum(axis=1)
         minus_2c = -2.0 * coarse.T
         guess = np.empty(len(xy), dtype=np.int64)
-        for start in range(0, len(xy), 8192):
-            rank = xy[start : start + 8192] @ minus_2c
+        for start in range(0, len(xy), _BLOCK_POINTS):
+            rank = xy[start : start + _BLOCK_POINTS] @ minus_2c
             rank += coarse_norm2
-            guess[start : start + 8192] = coarse_index[rank.argmin(axis=1)]
+            guess[start : start + _BLOCK_POINTS] = coarse_index[rank.argmin(axis=1)]
         return guess
 
     def _window_choice(
@@ -534,9 +537,9 @@ class ReferencePath:
         # operations in the same order as dx * dx + dy * dy.
         xs_rows = sliding_window_view(xs_ext, len(offsets))
         ys_rows = sliding_window_view(ys_ext, len(offsets))
-        for start in range(0, len(rows), 8192):
-            r = rows[start : start + 8192]
-            first_ext = start_ext[start : start + 8192]
+        for start in range(0, len(rows), _BLOCK_POINTS):
+            r = rows[start : start + _BLOCK_POINTS]
+            first_ext = start_ext[start : start + _BLOCK_POINTS]
             d2 = xs_rows[first_ext]
             d2 -= xy[r, 0, None]
             d2 *= d2
@@ -544,7 +547,7 @@ class ReferencePath:
             dy -= xy[r, 1, None]
             dy *= dy
             d2 += dy
-            d2[offsets > span[start : start + 8192, None]] = np.inf
+            d2[offsets > span[start : start + _BLOCK_POINTS, None]] = np.inf
             out[r] = lo[r] + d2.argmin(axis=1)
         return out
 
