@@ -55,6 +55,7 @@ bench: $(STAMP)
 # Style, the layers' import contracts (pyproject [tool.importlinter]) and the types.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/lint-imports --no-cache
 	$(BIN)/mypy
 

@@ -123,5 +123,6 @@ def main() -> None:
         " of the loop; and the summary's tracking would have to be native too."
     )
 
+
 if __name__ == "__main__":
     main()

@@ -67,11 +67,18 @@ class Robot:
             version, sender, stream, epoch, seq, sent_ns, payload = msgpack.unpackb(body, raw=False)
         except Exception:  # not msgpack, or not a 7-element envelope
             return "malformed"
-        if not (type(version) is int and version == VERSION and sender == "controller"
-                and stream in PAYLOAD_LEN and type(payload) is list and len(payload) == PAYLOAD_LEN[stream]
-                and all(type(v) is int and -(2**63) <= v < 2**63 for v in (epoch, seq, sent_ns))
-                and epoch >= 0 and seq >= 0
-                and all(type(v) in (int, float) and math.isfinite(v) and abs(v) <= 1e12 for v in payload)):
+        if not (
+            type(version) is int
+            and version == VERSION
+            and sender == "controller"
+            and stream in PAYLOAD_LEN
+            and type(payload) is list
+            and len(payload) == PAYLOAD_LEN[stream]
+            and all(type(v) is int and -(2**63) <= v < 2**63 for v in (epoch, seq, sent_ns))
+            and epoch >= 0
+            and seq >= 0
+            and all(type(v) in (int, float) and math.isfinite(v) and abs(v) <= 1e12 for v in payload)
+        ):
             return "malformed"
         known, highest, window, newest = self.streams.get(stream, (-1, -1, set(), -math.inf))
         if epoch < known:

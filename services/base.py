@@ -500,7 +500,7 @@ def add_service_options(parser: argparse.ArgumentParser, peers: tuple[str, ...])
         type=address,
         default=None,
         metavar="H:P",
-        help="serve Prometheus metrics at http://H:P/metrics (\":9100\" is 127.0.0.1:9100; read-only, "
+        help='serve Prometheus metrics at http://H:P/metrics (":9100" is 127.0.0.1:9100; read-only, '
         "no token); needs prometheus-client (pip install 'wiremote[metrics]')",
     )
     parser.add_argument(

@@ -58,9 +58,7 @@ def require() -> None:
     try:
         import foxglove  # noqa: F401
     except ImportError:
-        raise LiveViewUnavailable(
-            "--foxglove needs foxglove-sdk: pip install 'wiremote[foxglove]'"
-        ) from None
+        raise LiveViewUnavailable("--foxglove needs foxglove-sdk: pip install 'wiremote[foxglove]'") from None
 
 
 class LiveView:

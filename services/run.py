@@ -260,7 +260,8 @@ class System:
                 self.metrics[name] = f"http://127.0.0.1:{port}/metrics"
                 # A proxy serves /metrics on its control port (with the run's token); a node on --metrics.
                 metered[name] = [
-                    "--control" if name in PROXY_OF.values() else "--metrics", f"127.0.0.1:{port}"
+                    "--control" if name in PROXY_OF.values() else "--metrics",
+                    f"127.0.0.1:{port}",
                 ]
             for link, proxy in PROXY_OF.items():
                 metered[proxy] += ["--name", link]

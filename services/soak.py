@@ -363,7 +363,10 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_
     if error is not None or system.failure is not None and "deviation_mm" not in (summary or {}):
         # Nothing to analyse per phase: the failure (or the error) and the measured duration.
         report: dict[str, Any] = {
-            "failure": system.failure, "error": error, "run_dir": str(out), "all_recovered": False
+            "failure": system.failure,
+            "error": error,
+            "run_dir": str(out),
+            "all_recovered": False,
         }
         report["measured_s"] = (summary or {}).get("measured_s")
         with contextlib.suppress(OSError):

@@ -99,7 +99,7 @@ def test_counts_and_values_match_the_csvs(sim_run):
             assert msg["lost"] == (released < 0)
             assert msg["delay_ms"] == (None if released < 0 else (released - t_ns) * 1e-6)
 
-    (_, path), = channels["/path"][1]
+    ((_, path),) = channels["/path"][1]
     line = path["entities"][0]["lines"][0]
     assert line["type"] == 0 and len(line["points"]) > 100
 

@@ -110,9 +110,7 @@ def _record(title: str, **properties: dict) -> dict:
 
 
 SCHEMAS: dict[str, dict] = {
-    "foxglove.PoseInFrame": _record(
-        "foxglove.PoseInFrame", frame_id={"type": "string"}, pose=_POSE
-    ),
+    "foxglove.PoseInFrame": _record("foxglove.PoseInFrame", frame_id={"type": "string"}, pose=_POSE),
     "foxglove.Log": _record(
         "foxglove.Log",
         level={"type": "integer", "description": "1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL"},

@@ -421,9 +421,7 @@ class Codec:
             raise ValueError(f"{type(message).__name__} encodes to {len(data)} bytes > {MAX_DATAGRAM_BYTES}")
         return data
 
-    def decode(
-        self, data: bytes, now_ns: int, streams: Collection[str] | None = None
-    ) -> tuple[str, Message]:
+    def decode(self, data: bytes, now_ns: int, streams: Collection[str] | None = None) -> tuple[str, Message]:
         """(sender, message), or ProtocolError with the reason (also counted in `rejected`).
 
         `streams`, if given, are the only streams accepted (others are "malformed")."""
