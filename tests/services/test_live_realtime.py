@@ -56,7 +56,9 @@ def test_a_client_sees_the_channels_and_live_poses(tmp_path):
         line = proc.stderr.readline().strip()
         found = re.fullmatch(r"wiremote run: Foxglove live view on ws://127\.0\.0\.1:(\d+)", line)
         assert found, line
-        info, channels, poses = asyncio.run(watch(int(found.group(1)), want_poses=50))
+        # 1.5 s of poses: the robot starts moving about 0.6 s after its first tick (the controller's
+        # clock samples and first observation come first), and a client may connect before that.
+        info, channels, poses = asyncio.run(watch(int(found.group(1)), want_poses=150))
         summary = json.loads(proc.communicate(timeout=60)[0])
     finally:
         proc.kill()
@@ -74,6 +76,6 @@ def test_a_client_sees_the_channels_and_live_poses(tmp_path):
     assert pose["schemaEncoding"] == "jsonschema"
     assert json.loads(pose["schema"]) == SCHEMAS["foxglove.PoseInFrame"]
     times = [t for t, _ in poses]
-    assert times == sorted(times) and times[-1] - times[0] > 0.2e9  # 50 ticks of 10 ms, as they happen
+    assert times == sorted(times) and times[-1] - times[0] > 1.0e9  # 150 ticks of 10 ms, as they happen
     assert {p["frame_id"] for _, p in poses} == {"world"}
     assert poses[-1][1]["pose"]["position"]["x"] != poses[0][1]["pose"]["position"]["x"]  # the robot moves
