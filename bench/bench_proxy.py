@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import http.client
 import json
+import math
 import os
 import re
 import select
@@ -201,6 +202,36 @@ def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
     return np.array([delays[p] for p in payloads if p in delays]) / 1e6
 
 
+def send_path_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
+    """How long (ms) after a plain blocking `sendto` begins the capture sees its datagram on `lo`:
+    the kernel's send path, the least delay error of any release that starts its send when due."""
+    sink = sink_socket()
+    sink.setblocking(False)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    addr = (LOCALHOST, sink.getsockname()[1])
+    tag = os.urandom(8)
+    began_ns: dict[bytes, int] = {}
+    cap = Capture([addr[1]])
+    with cap:
+        next_s = time.monotonic()
+        for i in range(count):
+            next_s += 1 / rate_hz
+            while time.monotonic() < next_s:
+                pass
+            payload = tag + i.to_bytes(8, "big")
+            began_ns[payload] = time.time_ns()  # the capture stamps CLOCK_REALTIME too
+            sender.sendto(payload, addr)
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    sink.recv(64)
+        time.sleep(0.3)
+    sender.close()
+    sink.close()
+    lags = [d.ts_ns - began_ns[d.payload] for d in cap.datagrams() if d.payload in began_ns]
+    cap.close()
+    return np.array(lags) / 1e6
+
+
 def iperf3_trials(rates_hz=RATES_HZ, duration_s: float = 2.0) -> list[dict]:
     """iperf3 -u at each rate: straight to its server, then through an empty-profile proxy."""
     server_port, relay_port = free_port(socket.SOCK_STREAM), free_port(socket.SOCK_STREAM)
@@ -255,7 +286,7 @@ def free_port(kind: int) -> int:
 
 
 def fmt(x, digits: int = 3) -> str:
-    return "—" if x is None else f"{x:.{digits}f}"
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
 def highest(rows: list[dict], loss_key: str) -> int:
@@ -273,8 +304,15 @@ def main() -> int:
     # 2-3× between minutes here) then falls alike on the baseline and on the proxy.
     rounds: list[dict] = []
     for _ in range(0 if why_no_capture else ROUNDS):
-        rounds.append({"relay": relay_trial(), **{p: capture_trial(p) for p in ("", "delay 20ms")}})
+        rounds.append(
+            {
+                "relay": relay_trial(),
+                "send": send_path_trial(),
+                **{p: capture_trial(p) for p in ("", "delay 20ms")},
+            }
+        )
     relay = np.concatenate([r["relay"] for r in rounds]) if rounds else None
+    send_path = np.concatenate([r["send"] for r in rounds]) if rounds else None
     captures = {
         p: {
             "captured": np.concatenate([r[p]["captured"] for r in rounds]),
@@ -301,8 +339,8 @@ def main() -> int:
     print("### Delay as a receiver sees it (tcpdump on `lo`, matched by payload)\n")
     print("`tcpdump -i lo --time-stamp-precision=nano` captures each datagram going into the proxy and "
           f"its copy going out; {ROUNDS} rounds of 2000 datagrams of 64 bytes at 1 kpps per profile, "
-          "and through a bare "
-          "relay. `/stats` is the proxy's own figure for the same datagrams (kernel receive "
+          "through a bare relay, and from a bare `sendto` to the capture (the kernel's send path). "
+          "`/stats` is the proxy's own figure for the same datagrams (kernel receive "
           "timestamp to the middle of its `sendto`). "
           "Floor: a bare loop waiting for 2000 deadlines 1 ms apart (`netem.capture.wait_floor_ms`), "
           "before and after the captures.\n")  # fmt: skip
@@ -317,6 +355,11 @@ def main() -> int:
         print(f"| bare relay (`netem.capture.BareRelay`: Python `recv` then `sendto`), capture | "
               f"{fmt(r50)} | {fmt(r99)} | {r99 / max(f99, g99):.2f} | the floor of any userspace "
               f"relay here; {len(relay)} of {ROUNDS * 2000} forwarded |")  # fmt: skip
+        s50, s99 = np.percentile(send_path, [50, 99]) if len(send_path) else (math.nan, math.nan)
+        print(f"| bare `sendto` (`send_path_trial`): the capture's time less the call's start | "
+              f"{fmt(s50)} | {fmt(s99)} | {s99 / max(f99, g99):.2f} | the kernel's send path: the "
+              f"least delay error of a release that starts its send when due; {len(send_path)} of "
+              f"{ROUNDS * 2000} captured |")  # fmt: skip
     for profile, c in captures.items():
         name = f"`{profile}`" if profile else "empty profile (added latency)"
         target = 20.0 if profile else 0.0
@@ -406,7 +449,8 @@ def main() -> int:
         lateness = np.median([r["stats"]["lateness_ms"]["p50"] for r in captures["delay 20ms"]["rounds"]])
         print(f"| `delay 20ms` captured p50 error ≤ 0.020 ms | {'yes' if abs(d50) <= 0.02 else 'no'} | "
               f"{d50 * 1000:.1f} µs (its `/stats` lateness p50, median of rounds, "
-              f"{lateness * 1000:.1f} µs) |")  # fmt: skip
+              f"{lateness * 1000:.1f} µs; a bare `sendto` reaches the capture {s50 * 1000:.1f} µs "
+              f"after it begins, p50 of the same rounds) |")  # fmt: skip
         for profile, cap in captures.items():
             exact = all(
                 r["stats"]["received"] == r["into"]

@@ -30,7 +30,10 @@ def main() -> int:
         sys.stderr.write(result.stderr)
         if result.returncode != 0:
             failed += 1
-            sections.append(f"## {script.stem}\n\nFAILED (exit {result.returncode})\n")
+            last = (result.stderr.strip().splitlines() or [""])[-1]
+            print(f"{script.name} failed (exit {result.returncode}): its section keeps the last figures",
+                  file=sys.stderr)  # fmt: skip
+            sections.append(f"## {script.stem}\n\nFAILED (exit {result.returncode}): {last}\n")
         else:
             sections.append(result.stdout.strip() + "\n")
     header = (
@@ -45,7 +48,9 @@ def main() -> int:
         # Replace only the sections that were rerun, keep the others.
         kept = _split_sections(target.read_text())
         for script, text in zip(scripts, sections, strict=True):
-            kept[script.stem] = text
+            # A failed rerun does not wipe the section's last good figures.
+            if not (text.startswith(f"## {script.stem}\n\nFAILED") and script.stem in kept):
+                kept[script.stem] = text
         sections = [kept[k] for k in sorted(kept)]
     # One blank line between sections, however many a kept section brought along.
     target.write_text(header + "\n".join(section.strip() + "\n" for section in sections))
