@@ -38,6 +38,10 @@ COUNT = 1000
 # trial on this host is 26 µs apart now and then: the test guards against a gross error
 # (a wrong clock or stamp) at 50 µs and leaves the goal to the benchmark.
 STATS_P50_BOUND_MS = 0.050
+# Likewise the latency goals (p50 error ≤ 50 µs empty, ≤ 20 µs with a delay): one trial's p50 sits
+# 7-112 µs above the same minute's bare relay here, so the test allows 200 µs above the floor (a
+# millisecond-scale error still fails) and the benchmark holds the goals, pooling rounds.
+P50_MARGIN_MS = 0.200
 RATE_HZ = 1000.0
 
 
@@ -106,11 +110,9 @@ def bare_relay_p50_ms() -> float:
 
 
 @pytest.mark.parametrize(
-    ("profile", "target_ms", "p50_limit_ms"),
-    [("", 0.0, 0.050), ("delay 20ms", 20.0, 0.020)],
-    ids=["empty", "delay20ms"],
+    ("profile", "target_ms"), [("", 0.0), ("delay 20ms", 20.0)], ids=["empty", "delay20ms"]
 )
-def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms, p50_limit_ms):
+def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms):
     # With a delay the release thread waits for a deadline: the floor is the bare loop's;
     # without, a datagram wakes the proxy: the floor is the bare relay's.
     def floor() -> float:
@@ -127,7 +129,7 @@ def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms, p50_
     assert stats["dropped_total"] == into - out
     assert out >= 0.99 * COUNT
     captured_p50_ms = statistics.median(delays_ms)
-    assert abs(captured_p50_ms - target_ms) <= p50_limit_ms + floor_p50_ms, (captured_p50_ms, floor_p50_ms)
+    assert abs(captured_p50_ms - target_ms) <= P50_MARGIN_MS + floor_p50_ms, (captured_p50_ms, floor_p50_ms)
     # The capture sees the datagram cross inside the send call, near its middle, where /stats
     # times it (-9 to +3 µs apart at the median under load; either end of the call is 15-25 µs off,
     # and a proxy timing from its read instead of the kernel's stamp misses by more).
