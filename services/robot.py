@@ -56,6 +56,7 @@ from wiremote.wire.codec import TruthPose
 MIN_WAKE_EARLY_NS = 50_000
 WAKE_MARGIN_NS = 20_000
 SWITCH_INTERVAL_S = 50e-6
+TRUTH_RESOLVE_EVERY_S = 2.0  # how often a truth address given by name is looked up again
 
 
 class DeadlineWait:
@@ -124,7 +125,12 @@ class RobotService(Service):
         self._thread.start()
 
     async def _resolve_truth(self, host: str, port: int) -> None:
-        self.truth_addr = await resolve_udp(host, port)
+        # Looked up again now and then: a camera container that restarts, or a name that
+        # first resolved before its container had its own address, gets a new address, and
+        # the truth (sent without any reply to notice a dead address) must follow it.
+        while True:
+            self.truth_addr = await resolve_udp(host, port)
+            await asyncio.sleep(TRUTH_RESOLVE_EVERY_S)
 
     async def stop(self) -> None:
         self._halt.set()

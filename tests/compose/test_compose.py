@@ -168,8 +168,15 @@ def test_compose_runs_the_experiment_and_leaves_nothing(tmp_path):
             # Say why: collect's own words (it exits 1 with a reason when it cannot compute).
             logs = _run(["podman", "logs", f"{PROJECT}_collect_1"], check=False)
             files = sorted(f.name for f in run_dir.iterdir()) if run_dir.exists() else []
+            # ... and the tails of the nodes' own logs, which say where a stream stopped.
+            tails = {
+                name: _run(["podman", "logs", "--tail", "15", f"{PROJECT}_{name}_1"], check=False)
+                for name in ("camera", "robot", "controller")
+            }
+            said = "".join(f"\n--- {n}:\n{p.stdout[-1500:]}{p.stderr[-1500:]}" for n, p in tails.items())
             pytest.fail(
-                f"no result.json; collect said: {logs.stdout[-2000:]}{logs.stderr[-2000:]}; files {files}"
+                f"no result.json; collect said: {logs.stdout[-2000:]}{logs.stderr[-2000:]}; "
+                f"files {files}{said}"
             )
         result = json.loads((run_dir / "result.json").read_text())
         # The robot's ground truth under the one name both modes use (robot.ground_truth.csv before).
