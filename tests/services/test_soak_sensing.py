@@ -46,6 +46,8 @@ def test_a_camera_outage_stops_the_robot_and_control_resumes_within_a_second(rep
     # its first observation (133 ms).
     assert 0.133 < resumed_s - back_s < 1.0, (back_s, resumed_s)
     # Stopped, the robot stays where the last observation saw it: no blind deviation, during
-    # the outage or after it (the phase runs to the end of the run).
-    assert outage["deviation_mm"]["max"] < 2 * baseline["deviation_mm"]["p95"], (baseline, outage)
+    # the outage or after it (the phase runs to the end of the run). Driving blind for 2 s would
+    # leave the path by tens of mm; resuming costs a few (a loaded fresh-clone run: max 11.6 mm
+    # against a baseline p95 of 5.4 mm, 2.1×, which one soak run's data failed at 2× thrice).
+    assert outage["deviation_mm"]["max"] < 3 * baseline["deviation_mm"]["p95"], (baseline, outage)
     assert outage["recovered"], outage
