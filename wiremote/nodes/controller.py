@@ -149,13 +149,21 @@ class ControllerNode(Node):
 
     def _on_status(self, status: RobotStatus, now_ns: int) -> None:
         clock = self.peer_clocks["robot"]
-        # Each echo is a four-timestamp exchange: the stage stream measures the clock.
+        synced = clock.synced
+        # Each echo is a four-timestamp exchange (the stage stream measures the clock, from the
+        # start) and, once the clock is known, a one-way delay for the send strategy. Lengths may
+        # differ in a hostile datagram: pair what pairs, never raise.
         for echo_seq, received_ns in zip(status.echo_seqs, status.echo_received_ns, strict=False):
             sent = self._sent_ns.get(echo_seq)
             if sent is not None:
                 self._stream_exchange("robot", sent, received_ns, status.sent_ns, now_ns)
-        if not clock.synced:
+                if synced:
+                    self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
+        if not synced:
             return
+        if self._stream_due_ns is not None and status.echo_seqs:
+            # An echo may change the period, and with it the next deadline (as the robot's does).
+            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
         if self.echo_status:
             self._status_echoes.append((status.seq, max(0, now_ns - clock.to_local(status.sent_ns))))
             if len(self._status_echoes) >= MAX_ECHOES_PER_STATUS:
@@ -184,14 +192,6 @@ class ControllerNode(Node):
                 self._pending.popleft()
         if feedback:
             self.history_known_until_ns = max(self.history_known_until_ns, clock.to_local(status.sent_ns))
-        # Lengths may differ in a hostile datagram: pair what pairs, never raise.
-        for echo_seq, received_ns in zip(status.echo_seqs, status.echo_received_ns, strict=False):
-            sent = self._sent_ns.get(echo_seq)
-            if sent is not None:
-                self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
-        if self._stream_due_ns is not None and status.echo_seqs:
-            # An echo may change the period, and with it the next deadline (as the robot's does).
-            self._stream_due_ns = self.strategy.next_send_ns(now_ns)
         if self._learns:
             self._learn(now_ns)
 
