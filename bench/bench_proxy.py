@@ -44,6 +44,19 @@ RATES_HZ = (20_000, 40_000, 60_000, 80_000)
 PROFILES = ("", "delay 5ms")
 LOSS_LIMIT = 0.01
 ROUNDS = 3  # interleaved capture rounds (bare relay, empty profile, delay 20ms), pooled
+# The empty profile again with the proxy polling instead of sleeping between datagrams.
+BUSY_POLL = ("--busy-poll-us", "2000")
+# Each capture trial: its label, the proxy's profile and options, the delay it should add (ms).
+TRIALS = {
+    "": ("", (), 0.0),
+    "busy": ("", BUSY_POLL, 0.0),
+    "delay 20ms": ("delay 20ms", (), 20.0),
+}
+TRIAL_NAMES = {
+    "": "empty profile (added latency)",
+    "busy": f"empty profile, `{' '.join(BUSY_POLL)}`",
+    "delay 20ms": "`delay 20ms`",
+}
 IPERF_WINDOW = "4M"  # both ends' socket buffers (net.core.rmem_max here)
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 SO_SNDBUFFORCE = getattr(socket, "SO_SNDBUFFORCE", 32)
@@ -52,10 +65,10 @@ SO_SNDBUFFORCE = getattr(socket, "SO_SNDBUFFORCE", 32)
 class Proxy:
     """`python -m netem` on ephemeral loopback ports (or `port`), with its control API."""
 
-    def __init__(self, upstream_port: int, up: str, port: int = 0):
+    def __init__(self, upstream_port: int, up: str, port: int = 0, extra: tuple[str, ...] = ()):
         self.args = [sys.executable, "-m", "netem", "--listen", f"{LOCALHOST}:{port}",
                      "--upstream", f"{LOCALHOST}:{upstream_port}", "--control", f"{LOCALHOST}:0",
-                     "--netem", up]  # fmt: skip
+                     "--netem", up, *extra]  # fmt: skip
 
     def __enter__(self) -> Proxy:
         self.proc = subprocess.Popen(self.args, cwd=ROOT, stdout=subprocess.PIPE, text=True)
@@ -161,11 +174,13 @@ def throughput(profile: str, rates_hz=RATES_HZ, duration_s: float = 1.0) -> list
     return rows
 
 
-def capture_trial(profile: str, count: int = 2000, rate_hz: float = 1000) -> dict:
+def capture_trial(
+    profile: str, count: int = 2000, rate_hz: float = 1000, extra: tuple[str, ...] = ()
+) -> dict:
     """Delay (ms) as tcpdump sees it and as `/stats` says, for `count` datagrams at `rate_hz`."""
     upstream = sink_socket()
     up_port = upstream.getsockname()[1]
-    with Proxy(up_port, profile) as proxy:
+    with Proxy(up_port, profile, extra=extra) as proxy:
         blast((LOCALHOST, proxy.port), 1000, 0.01)  # the mapping opens before the capture
         time.sleep(0.2)
         proxy.call("POST", "/reset")
@@ -175,14 +190,16 @@ def capture_trial(profile: str, count: int = 2000, rate_hz: float = 1000) -> dic
         with cap:
             blast((LOCALHOST, proxy.port), rate_hz, 0, payloads)
             time.sleep(0.3)
-        stats = proxy.call("GET", "/stats")["up"]
+        everything = proxy.call("GET", "/stats")
+        stats = everything["up"]
     upstream.close()
     datagrams = cap.datagrams()
     cap.close()
     delays = match_delays(datagrams, proxy.port, up_port)
     captured = np.array([delays[p] for p in payloads if p in delays]) / 1e6
     into = sum(1 for d in datagrams if d.dst_port == proxy.port and d.payload[:8] == tag)
-    return {"captured": captured, "stats": stats, "into": into, "out": len(captured)}
+    return {"captured": captured, "stats": stats, "into": into, "out": len(captured),
+            "send_path": everything.get("send_path", {}).get("up")}  # fmt: skip
 
 
 def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
@@ -308,7 +325,10 @@ def main() -> int:
             {
                 "relay": relay_trial(),
                 "send": send_path_trial(),
-                **{p: capture_trial(p) for p in ("", "delay 20ms")},
+                **{
+                    label: capture_trial(profile, extra=extra)
+                    for label, (profile, extra, _) in TRIALS.items()
+                },
             }
         )
     relay = np.concatenate([r["relay"] for r in rounds]) if rounds else None
@@ -320,7 +340,7 @@ def main() -> int:
             "out": sum(r[p]["out"] for r in rounds),
             "rounds": [r[p] for r in rounds],
         }
-        for p in (("", "delay 20ms") if rounds else ())
+        for p in (TRIALS if rounds else ())
     }
     floor_after = np.array(wait_floor_ms(2000))
     g50, g99 = np.percentile(floor_after, [50, 99])
@@ -340,8 +360,13 @@ def main() -> int:
     print("`tcpdump -i lo --time-stamp-precision=nano` captures each datagram going into the proxy and "
           f"its copy going out; {ROUNDS} rounds of 2000 datagrams of 64 bytes at 1 kpps per profile, "
           "through a bare relay, and from a bare `sendto` to the capture (the kernel's send path). "
+          "Buffered, not in `--immediate-mode`, which wakes tcpdump from inside each sender's "
+          "system call and so adds 10-35 µs to the very path it measures here (`netem.capture`). "
           "`/stats` is the proxy's own figure for the same datagrams (kernel receive "
-          "timestamp to the middle of its `sendto`). "
+          "timestamp to the kernel's transmit stamp of a release, to the middle of its `sendto` "
+          "for a datagram forwarded at once). A release begins its send early by a lead learnt from "
+          "the transmit stamps, so that the median copy crosses at its due time "
+          "(`netem.send_path`). "
           "Floor: a bare loop waiting for 2000 deadlines 1 ms apart (`netem.capture.wait_floor_ms`), "
           "before and after the captures.\n")  # fmt: skip
     print("| measure | p50 ms | p99 ms | p99 / floor p99 | note |")
@@ -358,11 +383,10 @@ def main() -> int:
         s50, s99 = np.percentile(send_path, [50, 99]) if len(send_path) else (math.nan, math.nan)
         print(f"| bare `sendto` (`send_path_trial`): the capture's time less the call's start | "
               f"{fmt(s50)} | {fmt(s99)} | {s99 / max(f99, g99):.2f} | the kernel's send path: the "
-              f"least delay error of a release that starts its send when due; {len(send_path)} of "
+              f"delay error of a release that starts its send when due; {len(send_path)} of "
               f"{ROUNDS * 2000} captured |")  # fmt: skip
-    for profile, c in captures.items():
-        name = f"`{profile}`" if profile else "empty profile (added latency)"
-        target = 20.0 if profile else 0.0
+    for label, c in captures.items():
+        name, target = TRIAL_NAMES[label], TRIALS[label][2]
         cap = c["captured"]
         c50, c99 = np.percentile(cap, [50, 99]) if len(cap) else (None, None)
         received = sum(r["stats"]["received"] for r in c["rounds"])
@@ -370,6 +394,10 @@ def main() -> int:
         dropped = sum(r["stats"]["dropped_total"] for r in c["rounds"])
         counts = (f"captured in {c['into']}, out {c['out']}; /stats received {received}, "
                   f"sent {sent}, dropped {dropped}")  # fmt: skip
+        if target:
+            early = float(np.mean(cap < target)) if len(cap) else math.nan
+            c1 = (np.percentile(cap, 1) - target) * 1000 if len(cap) else math.nan
+            counts += f"; {early:.0%} crossed before their due time, the 1st percentile {c1:+.1f} µs"
         print(f"| {name}, capture | {fmt(c50)} | {fmt(c99)} | "
               f"{fmt(None if c99 is None else (c99 - target) / max(f99, g99), 2)} | "
               f"p50 error {fmt(None if c50 is None else (c50 - target) * 1000, 1)} µs; "
@@ -381,14 +409,16 @@ def main() -> int:
               f"differs from the same round's capture p50 by "
               f"{', '.join(fmt(None if g is None else g * 1000, 1) for g in gaps)} µs |")  # fmt: skip
     if rounds:
+
+        def per_round(label: str, target_ms: float = 0.0) -> str:
+            return ", ".join(f"{(np.percentile(r[label]['captured'], 50) - target_ms) * 1000:.1f}"
+                             for r in rounds)  # fmt: skip
+
         relay_p50 = ", ".join(f"{np.percentile(r['relay'], 50) * 1000:.1f}" for r in rounds)
-        empty_p50 = ", ".join(f"{np.percentile(r['']['captured'], 50) * 1000:.1f}" for r in rounds)
-        error_p50 = ", ".join(
-            f"{(np.percentile(r['delay 20ms']['captured'], 50) - 20) * 1000:.1f}" for r in rounds
-        )
-        print(f"\nRounds ({ROUNDS}, each: bare relay, empty profile, `delay 20ms`, 2000 datagrams "
-              f"apiece), p50 per round, µs: bare relay {relay_p50}; empty profile {empty_p50}; "
-              f"`delay 20ms` error {error_p50}. The tables pool the rounds.")  # fmt: skip
+        print(f"\nRounds ({ROUNDS}, each: bare relay, empty profile, empty profile busy-polling, "
+              f"`delay 20ms`, 2000 datagrams apiece), p50 per round, µs: bare relay {relay_p50}; "
+              f"empty profile {per_round('')}; busy-polling {per_round('busy')}; `delay 20ms` error "
+              f"{per_round('delay 20ms', 20.0)}. The tables pool the rounds.")  # fmt: skip
     print()
 
     print("### Throughput, 200-byte datagrams\n")
@@ -437,21 +467,25 @@ def main() -> int:
     print("| goal | met | measured |")
     print("|---|---|---|")
     if captures:
-        c = captures[""]["captured"]
         d = captures["delay 20ms"]["captured"]
-        e50, e99 = np.percentile(c, [50, 99])
         d50 = np.percentile(d, 50) - 20.0
-        print(f"| empty profile added latency p50 ≤ 0.050 ms | {'yes' if e50 <= 0.05 else 'no'} | "
-              f"{e50:.3f} ms (bare relay {r50:.3f}: the proxy adds {(e50 - r50) * 1000:.0f} µs to it; "
-              f"bare loop's floor p50 {f50:.3f}) |")  # fmt: skip
-        print(f"| empty profile added latency p99 ≤ 0.200 ms | {'yes' if e99 <= 0.2 else 'no'} | "
-              f"{e99:.3f} ms (bare relay {r99:.3f}) = {e99 / max(f99, g99):.2f} × floor p99 |")  # fmt: skip
+        for label in ("", "busy"):
+            e50, e99 = np.percentile(captures[label]["captured"], [50, 99])
+            how = "default" if label == "" else f"`{' '.join(BUSY_POLL)}`"
+            print(f"| empty profile added latency p50 ≤ 0.050 ms, {how} | {'yes' if e50 <= 0.05 else 'no'} | "
+                  f"{e50:.3f} ms (bare relay {r50:.3f}: the proxy adds {(e50 - r50) * 1000:.0f} µs to it; "
+                  f"bare loop's floor p50 {f50:.3f}) |")  # fmt: skip
+            floor_ratio = e99 / max(f99, g99)
+            print(f"| empty profile added latency p99 ≤ 0.200 ms, {how} | {'yes' if e99 <= 0.2 else 'no'} "
+                  f"| {e99:.3f} ms (bare relay {r99:.3f}) = {floor_ratio:.2f} × floor p99 |")  # fmt: skip
         lateness = np.median([r["stats"]["lateness_ms"]["p50"] for r in captures["delay 20ms"]["rounds"]])
+        leads = [r["send_path"]["lead_ns"] / 1000 for r in captures["delay 20ms"]["rounds"]]
         print(f"| `delay 20ms` captured p50 error ≤ 0.020 ms | {'yes' if abs(d50) <= 0.02 else 'no'} | "
-              f"{d50 * 1000:.1f} µs (its `/stats` lateness p50, median of rounds, "
-              f"{lateness * 1000:.1f} µs; a bare `sendto` reaches the capture {s50 * 1000:.1f} µs "
-              f"after it begins, p50 of the same rounds) |")  # fmt: skip
-        for profile, cap in captures.items():
+              f"{d50 * 1000:.1f} µs, {np.mean(d < 20.0):.0%} of copies before their due time (its "
+              f"`/stats` lateness p50, median of rounds, {lateness * 1000:.1f} µs; the release lead "
+              f"learnt, µs: {', '.join(f'{x:.1f}' for x in leads)}; a bare `sendto` reaches the "
+              f"capture {s50 * 1000:.1f} µs after it begins, p50 of the same rounds) |")  # fmt: skip
+        for label, cap in captures.items():
             exact = all(
                 r["stats"]["received"] == r["into"]
                 and r["stats"]["sent"] == r["out"]
@@ -461,7 +495,7 @@ def main() -> int:
             gaps = [_stats_gap_ms(r) for r in cap["rounds"]]
             worst = None if None in gaps else max(gaps, key=abs)
             ok = exact and worst is not None and abs(worst) <= 0.02
-            print(f"| `/stats` agrees with the capture, `{profile or 'empty'}`: counts exactly, "
+            print(f"| `/stats` agrees with the capture, {TRIAL_NAMES[label]}: counts exactly, "
                   f"delay p50 within 0.020 ms | {'yes' if ok else 'no'} | counts "
                   f"{'equal' if exact else 'differ'} in every round; "
                   f"p50 at most {fmt(worst)} ms apart |")  # fmt: skip

@@ -1,14 +1,21 @@
 """What a receiver on the wire sees of the proxy: a tcpdump capture on loopback, matched by payload.
 
-The proxy's own `/stats` time a datagram from its kernel receive timestamp to the
-middle of its `sendto` (where the datagram crosses the interface); a capture times it
+The proxy's own `/stats` time a datagram from its kernel receive timestamp to where
+its copy crossed the interface (the kernel's transmit stamp, netem.send_path); a capture times it
 from the moment the sender's datagram crossed the loopback interface to the moment the
 proxy's copy did, with one clock (the kernel's) for both. Each datagram sent through
 carries a unique payload, so its two appearances in the capture are paired by payload
 alone.
 
 `Capture` runs `tcpdump -i lo` (root, or CAP_NET_RAW) writing nanosecond timestamps
-to a pcap file; `read_pcap` reads it (Ethernet or Linux "cooked" framing, IPv4/IPv6,
+to a pcap file. Not in immediate mode: there, every packet wakes tcpdump from inside the
+sender's system call, which on a virtual machine adds 10-35 µs to the very send path being
+measured (a bare `sendto` reaches the capture 22 µs after the call begins, 12 µs without
+it, at 1 kpps here). Buffered, the kernel hands tcpdump whole blocks, stamping each packet
+as it passes all the same; a block is handed over when full or after libpcap's timeout,
+so stopping waits `FLUSH_S` first. On `lo` a datagram is stamped where the kernel queues
+it for receipt, the same stamp the receiving socket's `SO_TIMESTAMPNS` reads.
+`read_pcap` reads the file `read_pcap` reads it (Ethernet or Linux "cooked" framing, IPv4/IPv6,
 UDP only); `match_delays` pairs datagrams to the proxy with those it sent on.
 """
 
@@ -31,6 +38,9 @@ _LINKTYPE_ETHERNET = 1
 _LINKTYPE_LINUX_SLL = 113
 _LINKTYPE_NULL = 0
 _LINKTYPE_RAW = 101
+# libpcap's block timeout under tcpdump is 1 s: after that the kernel hands over a part-full
+# block, so nothing captured is left behind when the capture stops.
+FLUSH_S = 1.2
 
 
 @dataclass(frozen=True)
@@ -65,10 +75,9 @@ class Capture:
 
     def __enter__(self) -> Capture:
         expression = " or ".join(f"port {p}" for p in self.ports)
-        # -U, --immediate-mode: each packet is handed over and written as it comes (nothing is
-        # left in a buffer when the capture stops);
+        # -U: each block is written as it comes; no --immediate-mode (see the module's docstring);
         # -B: a large capture buffer, so the capture itself drops nothing at tens of kpps.
-        args = ["timeout", str(int(self.max_s)), "tcpdump", "-i", "lo", "-n", "-U", "--immediate-mode",
+        args = ["timeout", str(int(self.max_s)), "tcpdump", "-i", "lo", "-n", "-U",
                 "-B", "65536", "--time-stamp-precision=nano", "-s", str(self.snap_bytes),
                 "-w", str(self.path),
                 f"udp and ({expression})"]  # fmt: skip
@@ -90,6 +99,7 @@ class Capture:
         if self._proc is None:
             return
         if self._proc.poll() is None:
+            time.sleep(FLUSH_S)  # the last block handed over (see FLUSH_S)
             self._proc.send_signal(signal.SIGINT)  # tcpdump flushes and closes the file on SIGINT
             try:
                 self._proc.wait(10)

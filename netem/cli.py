@@ -30,6 +30,7 @@ MAX_CLIENTS = 65_536  # each mapping is a socket
 MAX_IDLE_TIMEOUT_S = 7 * 86_400.0
 MAX_DURATION_S = 86_400.0
 MAX_SPIN_US = 1_000_000
+MAX_BUSY_POLL_US = 10_000_000  # 10 s: beyond that the proxy would never sleep between bursts
 MAX_ECHO_DATAGRAM_BYTES = MAX_UDP_PAYLOAD_BYTES - 8  # room for the stamp
 MAX_MEASURE_WAIT_S = 60.0
 MIN_CONTROL_TOKEN_CHARS = 16
@@ -47,7 +48,10 @@ never its queue: rate, service, limit, slot; pass --netem-down "" for an
 unimpaired return path). Each direction is one link shared by all clients;
 with --shared-medium both directions' `service` stages queue at one server. Packets are released by a
 dedicated thread that sleeps until shortly before each due time and spins the
-rest (--spin-us), so releases are precise to tens of microseconds.
+rest (--spin-us), so releases are precise to tens of microseconds; each begins
+early by a lead learnt from the kernel's transmit stamps, so that the median copy
+crosses the interface at its due time (netem/SEMANTICS.md). --busy-poll-us keeps
+polling after each datagram instead of sleeping: less latency, a busy core.
 
 Datagrams longer than --max-datagram are dropped and counted. A new client
 beyond --max-clients takes the place of the idlest mapping (counted in
@@ -200,6 +204,15 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default {DEFAULT_SPIN_NS // 1000}; 0 saves CPU, costs precision)",
     )
     parser.add_argument(
+        "--busy-poll-us",
+        type=bounded_int(0, MAX_BUSY_POLL_US),
+        default=0,
+        metavar="US",
+        help="after each datagram, poll the sockets this long instead of sleeping (default 0: "
+        "sleep; a value above the gap between datagrams keeps a core busy while traffic flows "
+        "and spares each datagram the event loop's wake-up, tens of µs on a virtual machine)",
+    )
+    parser.add_argument(
         "--log-level",
         default="warning",
         choices=["debug", "info", "warning", "error"],
@@ -318,6 +331,7 @@ def proxy_config_from_args(args: argparse.Namespace) -> ProxyConfig:
         max_clients=args.max_clients,
         spin_ns=max(0, args.spin_us) * 1000,
         shared_medium=args.shared_medium,
+        busy_poll_ns=args.busy_poll_us * 1000,
     )
 
 

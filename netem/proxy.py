@@ -13,7 +13,7 @@ reads datagrams, asks the model when each copy leaves, and hands the copies to
 the `ReleaseScheduler` thread, which sends them with the sockets' own `sendto`
 at the due time (see netem.scheduler for why not asyncio timers).
 
-Reading: each socket has a read callback (`loop.add_reader`) that drains it
+Reading: each socket has a read callback (`ReadWatch`) that drains it
 with `recvmsg_into` into one preallocated buffer, up to `READ_BATCH` datagrams
 per wake-up, so a burst costs one loop iteration rather than one per datagram.
 A datagram's arrival time is the kernel's receive timestamp (`SO_TIMESTAMPNS`),
@@ -30,11 +30,14 @@ The empty profile with nothing queued (`_forward_listen`) sends each datagram
 from the receive buffer straight after reading it, with one clock read between;
 the arrival stamp, the mapping's activity and the statistics are taken after the
 send, so a datagram waits for its two system calls and little else. A send is
-timed where the datagram crosses the interface, inside the call: its middle, and
-for the release thread at most half an unhurried call in (a longer call waited for
-the GIL afterwards; `SendCrossing`). A capture on `lo` agrees with `/stats` to a
-few µs (netem/capture.py, BENCHMARKS.md). The release thread still starts a send
-no earlier than its due time: no copy leaves before its delay.
+timed where the datagram crosses the interface: by the kernel's transmit stamp,
+taken beside a capture's tap (at most one send every 0.5 ms asks for one), else by
+the usual latency of the stamped sends (`netem.send_path.SendPath`). A capture on
+`lo` agrees with `/stats` to a microsecond. The release thread begins a copy's send
+that latency ahead of its due time (less a margin: the least of the recent stamped
+sends, less 3 µs), so that the copy crosses the interface at its due time, where a
+receiver's capture sees it: no copy crosses before its delay but one sent just
+after the path got faster, by at most how much faster.
 
 Bad input from the network never raises out of `datagram_received`: oversize
 datagrams, send errors and ICMP errors are dropped, counted by reason in the
@@ -51,6 +54,7 @@ import contextlib
 import dataclasses
 import logging
 import os
+import select
 import socket
 import struct
 import sys
@@ -67,6 +71,7 @@ from numpy.typing import NDArray
 from netem.model import LinkModel, SharedServer
 from netem.profile import Profile, parse_profile
 from netem.scheduler import DEFAULT_SPIN_NS, DEFAULT_SWITCH_INTERVAL_S, ReleaseScheduler
+from netem.send_path import RX_STAMP_ANCILLARY_BYTES, SendPath, enable_tx_stamps, read_tx_stamp
 
 log = logging.getLogger(__name__)
 
@@ -94,14 +99,12 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 _TIMESPEC = struct.Struct("@ll")  # SO_TIMESTAMPNS(_OLD): two native longs
 _U32 = struct.Struct("=I")
-ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+# (and room for a transmit-stamp option's copy where the kernel cannot leave it out: send_path)
+ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size) + RX_STAMP_ANCILLARY_BYTES
 # How often the realtime-to-monotonic offset is measured again (a step of the wall
 # clock is then wrong for at most this long), and the change that counts as a step.
 CLOCK_RESAMPLE_NS = 100_000_000
 CLOCK_STEP_NS = 1_000_000
-
-
-_monotonic_ns = time.monotonic_ns
 
 
 def clock_ns() -> int:
@@ -259,6 +262,7 @@ class ProxyConfig:
     spin_ns: int = DEFAULT_SPIN_NS
     switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S  # None: leave the interpreter's
     shared_medium: bool = False  # both directions' `service` stages queue at one server
+    busy_poll_ns: int = 0  # keep polling the sockets this long after a datagram (0: sleep at once)
 
 
 class RateLimitedLog:
@@ -299,6 +303,7 @@ class DirectionStats:
         self._lateness_ms = [0.0] * RECENT_SAMPLES
         self._samples = 0
         self._max_lateness_ms = 0.0
+        self._min_lateness_ms: float | None = None  # how early a copy crossed, when negative
         self._highest_sent_seq = -1
 
     def record_sent(self, arrival_seq: int, delay_ms: float, lateness_ms: float) -> None:
@@ -315,6 +320,9 @@ class DirectionStats:
         self.delay_sum_ms += delay_ms
         if lateness_ms > self._max_lateness_ms:
             self._max_lateness_ms = lateness_ms
+        least = self._min_lateness_ms
+        if least is None or lateness_ms < least:
+            self._min_lateness_ms = lateness_ms
         # A bin holds [edge, next edge); a negative delay (never expected) goes to the first.
         self.delay_bins[max(bisect.bisect_right(DELAY_BIN_EDGES_MS, delay_ms) - 1, 0)] += 1
 
@@ -339,10 +347,12 @@ class DirectionStats:
                 },
                 "delay_sum_ms": self.delay_sum_ms,
                 "max_lateness_ms": self._max_lateness_ms,
+                "min_lateness_ms": self._min_lateness_ms,
             }
         out["delay_ms"] = _percentiles(np.array(delays))
         out["lateness_ms"] = _percentiles(np.array(lateness))
         out["lateness_ms"]["max"] = out.pop("max_lateness_ms")
+        out["lateness_ms"]["min"] = out.pop("min_lateness_ms")
         return out
 
 
@@ -351,43 +361,6 @@ def _percentiles(samples: NDArray[np.float64]) -> dict[str, Any]:
         return {"p50": None, "p99": None, "samples": 0}
     p50, p99 = np.percentile(samples, [50, 99])
     return {"p50": round(float(p50), 4), "p99": round(float(p99), 4), "samples": len(samples)}
-
-
-# How many send calls each estimate of `SendCrossing` is taken from, and its cap.
-SEND_WINDOW = 64
-MAX_HALF_CALL_NS = 50_000
-
-
-class SendCrossing:
-    """Where inside a send call the datagram crosses the interface: half an unhurried call in.
-
-    A capture on the wire finds a datagram about the middle of its `sendto`, which on a loaded
-    host takes tens of microseconds; a call that took much longer mostly waited for the GIL
-    after the kernel was done. So the crossing is timed at half the call, but at most half the
-    recent lower quartile of calls (`half_call_ns`, learnt from `SEND_WINDOW` calls, capped at
-    `MAX_HALF_CALL_NS`). Used by one thread at a time (the release thread, or the loop thread
-    inside a submission: both under the scheduler's lock).
-    """
-
-    __slots__ = ("half_call_ns", "_samples")
-
-    def __init__(self) -> None:
-        self.half_call_ns = 0  # 0: no estimate yet, the middle of each call is used
-        self._samples: list[int] = []
-
-    def sent_ns(self, before_ns: int, call_ns: int) -> int:
-        """The crossing time of a datagram whose send call began at `before_ns` and took `call_ns`."""
-        half_ns = call_ns // 2
-        cap_ns = self.half_call_ns
-        if cap_ns and half_ns > cap_ns:
-            half_ns = cap_ns
-        samples = self._samples
-        samples.append(call_ns)
-        if len(samples) >= SEND_WINDOW:
-            quartile_ns = sorted(samples)[len(samples) // 4]
-            self.half_call_ns = max(1, min(MAX_HALF_CALL_NS, quartile_ns // 2))
-            samples.clear()
-        return before_ns + half_ns
 
 
 class _Copy:
@@ -428,6 +401,8 @@ class Link:
         scheduler: ReleaseScheduler,
         events: RateLimitedLog,
         server: SharedServer | None = None,
+        kernel_clock: KernelClock | None = None,
+        stray_stamps: dict[int, int] | None = None,
     ) -> None:
         self.name = name
         self.stats = DirectionStats()
@@ -439,7 +414,9 @@ class Link:
         self.server = server  # the shared medium's server, or None for the model's own
         self.model = LinkModel(profile, rng, server)
         self._passthrough = is_passthrough(profile)
-        self.crossing = SendCrossing()  # for the copies the scheduler releases
+        self.path = SendPath(stray=stray_stamps)  # sends, and times each where it crosses the interface
+        # Converts the kernel's transmit stamps (CLOCK_REALTIME); the proxy refreshes its offset.
+        self.kernel_clock = kernel_clock if kernel_clock is not None else KernelClock()
 
     @property
     def profile(self) -> Profile:
@@ -503,10 +480,8 @@ class Link:
         scheduler are skipped; the outcome goes onto `results` ((arrival_ns, sent_ns) or a
         drop reason) for `record_sent_now`, which takes the statistics once per wake-up.
         """
-        sent_ns = clock_ns()
         try:
-            self._send(sock, data, addr)
-            results.append((arrival_ns, sent_ns))
+            results.append((arrival_ns, self._send(sock, data, addr)))
         except BlockingIOError:
             results.append("send_buffer_full")
         except OSError as exc:
@@ -593,53 +568,31 @@ class Link:
             if copy.mapping is not None:
                 copy.mapping.pending -= 1
 
-    def _send(self, sock: socket.socket, data: bytes, addr: Sockaddr | None) -> None:
-        """Send one datagram. A connected UDP socket reports an ICMP error about an *earlier*
-        datagram (the peer's port was closed: a node not up yet, or restarting) on the next call,
-        which then sends nothing; that error is noted and the datagram sent again, once."""
-        for attempt in (0, 1):
-            try:
-                if addr is None:
-                    sock.send(data)
-                else:
-                    sock.sendto(data, addr)
-                return
-            except ConnectionRefusedError as exc:
-                if attempt:
-                    raise
-                self.events.warning("icmp_error", "%s: an earlier datagram: %s", self.name, exc)
+    def _send(
+        self, sock: socket.socket, data: bytes, addr: Sockaddr | None, due_ns: int | None = None
+    ) -> int:
+        """Send one datagram; when it crossed the interface (`SendPath`). A connected UDP socket
+        reports an ICMP error about an *earlier* datagram (the peer's port was closed: a node not
+        up yet, or restarting) on the next call, which then sends nothing; that error is noted
+        and the datagram sent again, once."""
+        try:
+            return self.path.send(sock, data, addr, self.kernel_clock.offset_ns, due_ns)
+        except ConnectionRefusedError as exc:
+            self.events.warning("icmp_error", "%s: an earlier datagram: %s", self.name, exc)
+        return self.path.send(sock, data, addr, self.kernel_clock.offset_ns, due_ns)
 
     def _release(self, copy: _Copy, due_ns: int) -> None:
         """Runs on the release thread (or inline when already due): send, then count."""
         reason = None
         try:
-            # Clock reads right around the system call, with nothing between that could yield
-            # the GIL to the loop thread.
-            before_ns = _monotonic_ns()
-            if copy.addr is None:
-                copy.sock.send(copy.data)
-            else:
-                copy.sock.sendto(copy.data, copy.addr)
-            # The send time a capture agrees with (either end of the call is 15-25 µs off here).
-            sent_ns = self.crossing.sent_ns(before_ns, _monotonic_ns() - before_ns)
-        except ConnectionRefusedError as exc:  # see _send: about an earlier datagram; sent again, once
-            self.events.warning("icmp_error", "%s: an earlier datagram: %s", self.name, exc)
-            try:
-                sent_ns = _monotonic_ns()
-                if copy.addr is None:
-                    copy.sock.send(copy.data)
-                else:
-                    copy.sock.sendto(copy.data, copy.addr)
-            except BlockingIOError:
-                reason = "send_buffer_full"
-            except OSError as exc:
-                reason = "send_error"
-                self.events.warning("send_error", "%s: %s", self.name, exc)
+            sent_ns = self._send(copy.sock, copy.data, copy.addr, due_ns)
         except BlockingIOError:
             reason = "send_buffer_full"
         except OSError as exc:
             reason = "send_error"
             self.events.warning("send_error", "%s: %s", self.name, exc)
+        # The next release's send begins this far ahead of its due time, to cross at it.
+        self.scheduler.lead_ns = self.path.lead_ns
         stats = self.stats
         with stats.lock:
             stats.queue_depth -= 1
@@ -653,6 +606,109 @@ class Link:
                 copy.mapping.pending -= 1
 
 
+class ReadWatch:
+    """The proxy's sockets, watched through an epoll of its own that the event loop watches.
+
+    Not `loop.add_reader` on each socket: libuv (uvloop) stops polling a socket for good
+    when the kernel reports an error condition on it, and a socket with a transmit stamp in
+    its error queue polls as one (netem.send_path). An epoll descriptor never polls as an
+    error. A socket with datagrams is read by its callback; one that polls as an error alone
+    has its error queue drained (a stamp no send picked up, which would otherwise keep the
+    loop awake) and its pending error cleared. Without epoll (not Linux) each socket is
+    watched by the loop directly.
+    """
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        events: RateLimitedLog,
+        stray: dict[int, int] | None = None,
+        busy_poll_ns: int = 0,
+    ) -> None:
+        self._loop = loop
+        self._events = events
+        self.busy_poll_ns = busy_poll_ns
+        self._busy_until_ns = 0
+        self._busy = False  # a busy poll is scheduled
+        self.stray: dict[int, int] = {} if stray is None else stray  # for the send that asked
+        self._watched: dict[int, tuple[socket.socket, Any, tuple[Any, ...]]] = {}
+        self._epoll = select.epoll() if hasattr(select, "epoll") else None
+        self.stray_stamps = 0  # stamps drained by the loop, not by the send that asked
+        if self._epoll is not None:
+            loop.add_reader(self._epoll.fileno(), self._ready)
+
+    def watch(self, sock: socket.socket, callback: Any, *args: Any) -> None:
+        """Call `callback(*args)` whenever `sock` has datagrams to read."""
+        fd = sock.fileno()
+        self._watched[fd] = (sock, callback, args)
+        if self._epoll is None:
+            self._loop.add_reader(fd, callback, *args)
+        else:
+            self._epoll.register(fd, select.EPOLLIN)
+
+    def unwatch(self, sock: socket.socket) -> None:
+        """Stop watching `sock` (before it is closed)."""
+        fd = sock.fileno()
+        if self._watched.pop(fd, None) is None or fd < 0:
+            return
+        if self._epoll is None:
+            self._loop.remove_reader(fd)
+        else:
+            with contextlib.suppress(OSError):
+                self._epoll.unregister(fd)
+
+    def close(self) -> None:
+        """Stop watching everything."""
+        for sock, _, _ in list(self._watched.values()):
+            self.unwatch(sock)
+        if self._epoll is not None:
+            self._loop.remove_reader(self._epoll.fileno())
+            self._epoll.close()
+
+    def _ready(self) -> None:
+        if self.poll_now() and self.busy_poll_ns and not self._busy:
+            self._busy = True
+            self._busy_until_ns = clock_ns() + self.busy_poll_ns
+            self._loop.call_soon(self._busy_poll)
+
+    def _busy_poll(self) -> None:
+        """Poll again at the loop's next turn while datagrams came within `busy_poll_ns`: the
+        loop then never sleeps, so a datagram waits for no wake-up of this thread (tens of µs
+        on a virtual machine), at the cost of a core while traffic flows."""
+        now_ns = clock_ns()
+        if self.poll_now():
+            self._busy_until_ns = now_ns + self.busy_poll_ns
+        else:
+            os.sched_yield()
+        if now_ns < self._busy_until_ns and self._epoll is not None:
+            self._loop.call_soon(self._busy_poll)
+        else:
+            self._busy = False
+
+    def poll_now(self) -> int:
+        """Read every socket that has datagrams now, without waiting; how many were ready."""
+        if self._epoll is None:
+            return 0
+        ready = self._epoll.poll(0, READ_BATCH)
+        for fd, mask in ready:
+            entry = self._watched.get(fd)
+            if entry is None:
+                continue
+            sock, callback, args = entry
+            try:
+                if mask & select.EPOLLIN:
+                    callback(*args)
+                elif mask & select.EPOLLERR:
+                    stamp = read_tx_stamp(sock)
+                    if stamp is not None:
+                        self.stray[fd] = stamp
+                        self.stray_stamps += 1
+                    sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)  # reading it clears it
+            except Exception as exc:  # one socket's trouble must not stop the others' reads
+                self._events.warning("internal_error", "reading fd %d: %s: %s", fd, type(exc).__name__, exc)
+        return len(ready)
+
+
 class Mapping:
     """One client's NAT entry: its own upstream socket."""
 
@@ -661,7 +717,7 @@ class Mapping:
         self.sock = sock
         self.last_active_ns = now_ns
         self.pending = 0  # copies in the scheduler that use this mapping's socket
-        self.reading = False  # its read callback is registered with the loop
+        self.reading = False  # its socket is watched for reading (`ReadWatch`)
         self.rx: _RxSocket | None = None
 
 
@@ -672,16 +728,24 @@ class UdpProxy:
         self.config = config
         self.events = RateLimitedLog(log)
         self.scheduler = ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns)
+        self.kernel_clock = KernelClock()
+        self._stray_stamps: dict[int, int] = {}  # transmit stamps the loop drained, by descriptor
         up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
         # One process carries both directions, so a shared medium is one server object.
         server = SharedServer() if config.shared_medium else None
-        self.up = Link("up", config.up_profile, up_rng, self.scheduler, self.events, server)
-        self.down = Link("down", config.down_profile, down_rng, self.scheduler, self.events, server)
+        self.up, self.down = (
+            Link(
+                name, profile, rng, self.scheduler, self.events, server, self.kernel_clock, self._stray_stamps
+            )
+            for name, profile, rng in (
+                ("up", config.up_profile, up_rng),
+                ("down", config.down_profile, down_rng),
+            )
+        )
         self.mappings: dict[Sockaddr, Mapping] = {}
         self.expired_mappings = 0
         self.evicted_mappings = 0  # closed to make room for a new client in a full table
         self.started_ns = clock_ns()
-        self.kernel_clock = KernelClock()
         self.kernel_timestamps = False  # every socket so far granted SO_TIMESTAMPNS
         self.kernel_drop_counter = False  # ... and SO_RXQ_OVFL
         self._listen_sock: socket.socket | None = None
@@ -693,6 +757,7 @@ class UdpProxy:
         self._upstream_family: int = socket.AF_INET
         self._expiry_task: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._watch: ReadWatch | None = None
 
     @property
     def links(self) -> dict[str, Link]:
@@ -727,7 +792,8 @@ class UdpProxy:
         sock.bind(sockaddr)
         self._listen_sock = sock
         self._listen_rx = _RxSocket(sock, self.up)
-        self._loop.add_reader(sock.fileno(), self._read_listen)
+        self._watch = ReadWatch(self._loop, self.events, self._stray_stamps, self.config.busy_poll_ns)
+        self._watch.watch(sock, self._read_listen)
         self.scheduler.start()
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
 
@@ -740,9 +806,9 @@ class UdpProxy:
         self.scheduler.stop()
         for mapping in list(self.mappings.values()):
             self._close_mapping(mapping)
+        if self._watch is not None:
+            self._watch.close()
         if self._listen_sock is not None and self._listen_sock.fileno() >= 0:
-            if self._loop is not None:
-                self._loop.remove_reader(self._listen_sock.fileno())
             self._listen_sock.close()
 
     # -- reading --------------------------------------------------------------
@@ -819,7 +885,7 @@ class UdpProxy:
             if mapping is not None and nbytes <= limit and not flags & socket.MSG_TRUNC:
                 try:
                     mapping.sock.sendto(view[:nbytes], upstream)
-                    sent_ns = (read_ns + mono()) // 2  # the middle of the call (see _release)
+                    sent_ns = (read_ns + mono()) // 2  # the middle of the call (see SendPath.estimate)
                     outcome = None
                 except BlockingIOError:
                     outcome = "send_buffer_full"
@@ -947,8 +1013,8 @@ class UdpProxy:
             self.kernel_timestamps &= stamps
             self.kernel_drop_counter &= counter
             # Not connected: a connected UDP socket takes the upstream's ICMP errors (port
-            # unreachable while it restarts) as a socket error, which stops libuv's poll of it
-            # for good; replies from anyone but the upstream are dropped when read instead.
+            # unreachable while it restarts) as socket errors that fail its next read or send;
+            # replies from anyone but the upstream are dropped when read instead.
         except OSError as exc:
             self.up.count_drop("upstream_unreachable")
             self.events.warning("upstream_unreachable", "%s", exc)
@@ -956,16 +1022,15 @@ class UdpProxy:
         mapping = Mapping(addr, sock, now_ns)
         mapping.rx = _RxSocket(sock, self.down)
         self.mappings[addr] = mapping
-        assert self._loop is not None  # set by start(), before any mapping opens
-        rx = mapping.rx
-        self._loop.add_reader(sock.fileno(), self._read_upstream, mapping, rx)
+        assert self._watch is not None  # set by start(), before any mapping opens
+        self._watch.watch(sock, self._read_upstream, mapping, mapping.rx)
         mapping.reading = True
         return mapping
 
     def _close_mapping(self, mapping: Mapping) -> None:
         self.mappings.pop(mapping.client_addr, None)
-        if mapping.reading and self._loop is not None and mapping.sock.fileno() >= 0:
-            self._loop.remove_reader(mapping.sock.fileno())
+        if mapping.reading and self._watch is not None:
+            self._watch.unwatch(mapping.sock)
         mapping.reading = False
         mapping.sock.close()
 
@@ -1037,6 +1102,8 @@ class UdpProxy:
             "events_logged": dict(self.events.counts),
             "release_errors": self.scheduler.errors,
             "release_errors_by_reason": self.scheduler.error_counts(),
+            "send_path": {name: link.path.snapshot() for name, link in self.links.items()},
+            "stray_tx_stamps": 0 if self._watch is None else self._watch.stray_stamps,
             "up": self.up.stats.snapshot(),
             "down": self.down.stats.snapshot(),
         }
@@ -1049,6 +1116,7 @@ class UdpProxy:
 def _udp_socket(family: int) -> socket.socket:
     sock = socket.socket(family, socket.SOCK_DGRAM)
     sock.setblocking(False)
+    enable_tx_stamps(sock)  # where refused, the stamped sends find none and stop asking
     # The *FORCE options pass net.core.[rw]mem_max (privileged); else the plain ones, capped.
     for forced, option in ((getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF),
                            (getattr(socket, "SO_SNDBUFFORCE", 32), socket.SO_SNDBUF)):  # fmt: skip

@@ -19,6 +19,10 @@ better, which is why the cap is small and configurable.
 3. calls the entry's release function, which sends with a plain socket's
    `sendto` (a syscall, safe from any thread; asyncio transports are not).
 
+Steps 1-2 aim at the due time less `lead_ns`, which the caller sets: the time the
+kernel's send path takes to hand a datagram to the interface, so that it crosses
+there at its due time (netem.send_path learns it from transmit stamps). 0 by default.
+
 A packet that is already due when it is submitted and has nothing due before it
 is released inline by the caller, which saves the thread hand-off (tens of
 microseconds) on an unimpaired path while keeping release order.
@@ -110,6 +114,7 @@ class ReleaseScheduler:
         self.errors_by_reason: Counter[str] = Counter()  # packets lost to errors, by reason
         self._errors_lock = threading.Lock()
         self.wake_early_ns = min(spin_ns, 100_000)  # adapted to measured sleep overshoot
+        self.lead_ns = 0  # a release begins this long before its due time (set by the caller)
         self._overshoots_ns: list[int] = []
 
     # -- lifecycle -------------------------------------------------------------
@@ -195,10 +200,11 @@ class ReleaseScheduler:
             heap = self._heap
             head_ns = heap[0][0] if heap else None
             now_ns = self.clock()
+            horizon_ns = now_ns + self.lead_ns  # an entry due by then begins its release now
             for due_ns, payload in checked:
                 if due_ns - now_ns > MAX_DUE_AHEAD_NS:
                     self._drop(payload, on_drop, "due_too_far", f"{(due_ns - now_ns) / 1e9:.3g} s ahead")
-                elif (not heap or heap[0][0] > due_ns) and due_ns <= now_ns:
+                elif (not heap or heap[0][0] > due_ns) and due_ns <= horizon_ns:
                     self._call(release, payload, due_ns, on_drop)
                 else:
                     heapq.heappush(heap, (due_ns, next(self._tie), release, payload, on_drop))
@@ -252,11 +258,12 @@ class ReleaseScheduler:
                 if not heap:
                     cond.wait(0.5)
                     continue
-                due_ns = heap[0][0]
+                lead_ns = self.lead_ns
+                begin_ns = heap[0][0] - lead_ns  # when the head's release begins
                 now_ns = clock()
-                remaining_ns = due_ns - now_ns
+                remaining_ns = begin_ns - now_ns
                 if remaining_ns > self.wake_early_ns:
-                    planned_wake_ns = due_ns - self.wake_early_ns
+                    planned_wake_ns = begin_ns - self.wake_early_ns
                     sleep_s = (planned_wake_ns - now_ns) / 1e9
                     if sleep_s > MAX_SLEEP_S:
                         cond.wait(MAX_SLEEP_S)  # a long wait in steps, re-planned each time
@@ -266,16 +273,16 @@ class ReleaseScheduler:
                 if remaining_ns > 0:
                     cond.release()  # spin without the lock so submitters are not blocked
                     try:
-                        while clock() < due_ns:
+                        while clock() < begin_ns:
                             pass
                     finally:
                         cond.acquire()
                     # Straight on to the release: another turn of the loop costs µs of the
                     # precision the spin bought (an entry added meanwhile is in the heap too).
-                now_ns = clock()
+                horizon_ns = clock() + lead_ns
                 self._releasing = True
                 try:
-                    while heap and heap[0][0] <= now_ns:
+                    while heap and heap[0][0] <= horizon_ns:
                         entry_due_ns, _, release, payload, on_drop = heapq.heappop(heap)
                         self._call(release, payload, entry_due_ns, on_drop)
                 finally:

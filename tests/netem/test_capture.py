@@ -2,11 +2,11 @@
 
 tcpdump timestamps each datagram as it crosses `lo`, with the kernel's clock for the
 datagram going in and its copy coming out; unique payloads pair the two. The proxy's
-`/stats` time from its kernel receive timestamp to the middle of the send call, so both
-must agree: exactly in the counts, and in the median delay within 50 µs here (the goal, 20 µs,
-is the benchmark's).
-p50s only here; the p99s are in the benchmark
-(bench/bench_proxy.py), which this loaded host makes noisy.
+`/stats` time from its kernel receive timestamp to where the copy crossed the interface
+(the kernel's transmit stamp of a release; the middle of the send call when it forwards
+at once), so both must agree: exactly in the counts, and in the median delay within
+50 µs here (the goal, 20 µs, is the benchmark's). p50s only here; the p99s are in the
+benchmark (bench/bench_proxy.py), which this loaded host makes noisy.
 
 The goals hold beyond baselines measured in the same test, since on this shared host
 other work delays every wake-up by tens of µs, which no process here beats: the proxy adds
@@ -130,9 +130,9 @@ def test_capture_sees_the_delay_and_stats_agree_with_it(profile, target_ms):
     assert out >= 0.99 * COUNT
     captured_p50_ms = statistics.median(delays_ms)
     assert abs(captured_p50_ms - target_ms) <= P50_MARGIN_MS + floor_p50_ms, (captured_p50_ms, floor_p50_ms)
-    # The capture sees the datagram cross inside the send call, near its middle, where /stats
-    # times it (-9 to +3 µs apart at the median under load; either end of the call is 15-25 µs off,
-    # and a proxy timing from its read instead of the kernel's stamp misses by more).
+    # The capture sees the datagram cross inside the send call, where /stats times it (1-12 µs
+    # apart at the median here; a proxy timing from its read instead of the kernel's receive
+    # stamp misses by more).
     assert abs(stats["delay_ms"]["p50"] - captured_p50_ms) <= STATS_P50_BOUND_MS, (
         stats["delay_ms"],
         captured_p50_ms,

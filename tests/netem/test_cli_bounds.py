@@ -33,6 +33,8 @@ BAD = [
     ("proxy", ["--max-clients", "10000000"], "--max-clients"),
     ("proxy", ["--spin-us", "-1"], "--spin-us"),
     ("proxy", ["--spin-us", "1" + "0" * 40], "--spin-us"),
+    ("proxy", ["--busy-poll-us", "-5"], "--busy-poll-us"),
+    ("proxy", ["--busy-poll-us", "1e9"], "--busy-poll-us"),
     ("proxy", ["--listen", "127.0.0.1:70000"], "--listen"),
     ("proxy", ["--control", "0.0.0.0:0"], "--control-token-file"),
     ("proxy", ["--control", "127.0.0.1:0", "--control-token-file", "/dev/zero"], "/dev/zero"),

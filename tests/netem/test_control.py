@@ -11,6 +11,7 @@ import time
 import pytest
 
 from netem import parse_profile
+from netem.send_path import MAX_LEAD_NS
 from tests.netem.test_proxy import (
     LOCALHOST,
     ProxyProcess,
@@ -80,11 +81,17 @@ def test_stats_shape_and_reset_restores_the_start():
         assert up["received"] == 200
         assert up["received"] == up["sent"] + up["dropped_total"]
         assert sum(up["delay_histogram_ms"]["counts"]) == up["sent"]
-        # None released before its 2 ms delay (bins below [2, 5) ms stay empty); how late
-        # the rest are depends on the host (it pauses this VM), so only the median is bounded.
-        assert sum(up["delay_histogram_ms"]["counts"][:5]) == 0
+        # None crossed more than the release lead's cap before its 2 ms delay (the bins below
+        # [1, 2) ms stay empty); how late the rest are depends on the host (it pauses this VM),
+        # so only the median is bounded.
+        assert up["lateness_ms"]["min"] >= -MAX_LEAD_NS / 1e6
+        assert sum(up["delay_histogram_ms"]["counts"][:4]) == 0
         assert 2.0 <= up["delay_ms"]["p50"] < 5.0 and up["delay_ms"]["p99"] >= 2.0
         assert set(up) >= {"duplicated", "reordered", "corrupted", "queue_depth", "lateness_ms"}
+        # The releases were timed by the kernel's transmit stamps and learnt a lead from them.
+        path = stats["send_path"]["up"]
+        if path["tx_stamps"]:
+            assert path["stamped"] >= 0.9 * up["sent"] and path["lead_ns"] > 0, path
 
         assert proxy.request("PUT", "/profile/down", {"netem": "delay 7ms"})[0] == 200
         status, body = proxy.request("POST", "/reset")

@@ -5,17 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from netem import parse_profile
-from netem.proxy import (
-    MAX_HALF_CALL_NS,
-    SEND_WINDOW,
-    Address,
-    Link,
-    ProxyConfig,
-    RateLimitedLog,
-    SendCrossing,
-    UdpProxy,
-    log,
-)
+from netem.proxy import Address, Link, ProxyConfig, RateLimitedLog, UdpProxy, log
 
 MS = 1_000_000
 
@@ -78,6 +68,15 @@ class _RefusedOnce:
         self.sent.append(data)
         return len(data)
 
+    def sendmsg(self, buffers: list[bytes], ancdata: object = (), flags: int = 0) -> int:
+        return self.send(b"".join(buffers))  # the send that asks for a transmit stamp
+
+    def recvmsg(self, *args: object) -> tuple:
+        raise BlockingIOError  # no stamp: the send is timed by its call
+
+    def fileno(self) -> int:
+        return -1
+
 
 def test_an_icmp_error_about_an_earlier_datagram_does_not_lose_this_one():
     link = Link("up", parse_profile(""), np.random.default_rng(1), _Collect(), RateLimitedLog(log))
@@ -91,19 +90,3 @@ def test_an_icmp_error_about_an_earlier_datagram_does_not_lose_this_one():
     results = []
     link.send_now(b"y" * 20, 6 * MS, sock, None, results)
     assert sock.sent == [] and results == ["send_error"]
-
-
-def test_a_send_is_timed_half_an_unhurried_call_in():
-    crossing = SendCrossing()
-    assert crossing.sent_ns(1_000_000, 40_000) == 1_020_000  # no estimate yet: the middle
-    # Calls that also waited for the GIL (the upper half) do not move the estimate.
-    for _ in range(SEND_WINDOW // 2):
-        crossing.sent_ns(0, 30_000)
-    for _ in range(SEND_WINDOW // 2 - 1):
-        crossing.sent_ns(0, 90_000)
-    assert crossing.half_call_ns == 15_000
-    assert crossing.sent_ns(1_000_000, 20_000) == 1_010_000  # a quick call: its own middle
-    assert crossing.sent_ns(1_000_000, 400_000) == 1_015_000  # a slow one: capped
-    for _ in range(SEND_WINDOW):
-        crossing.sent_ns(0, 10**9)
-    assert crossing.half_call_ns == MAX_HALF_CALL_NS
