@@ -30,14 +30,14 @@ The empty profile with nothing queued (`_forward_listen`) sends each datagram
 from the receive buffer straight after reading it, with one clock read between;
 the arrival stamp, the mapping's activity and the statistics are taken after the
 send, so a datagram waits for its two system calls and little else. A send is
-timed where the datagram crosses the interface: by the kernel's transmit stamp,
-taken beside a capture's tap (at most one send every 0.5 ms asks for one), else by
-the usual latency of the stamped sends (`netem.send_path.SendPath`). A capture on
-`lo` agrees with `/stats` to a microsecond. The release thread begins a copy's send
-that latency ahead of its due time (less a margin: the least of the recent stamped
-sends, less 3 µs), so that the copy crosses the interface at its due time, where a
-receiver's capture sees it: no copy crosses before its delay but one sent just
-after the path got faster, by at most how much faster.
+timed where the datagram crosses the interface, where a receiver's capture sees
+it: by the kernel's transmit stamp of a release (at most one every 0.5 ms per
+direction asks for one), else by the usual latency of the stamped sends, or the
+middle of the call (`netem.send_path.SendPath`). The release thread begins each
+copy's send early by a lead learnt from those stamps (one for both directions, the
+one learnt last), so that the median copy crosses at its due time rather than a
+send path's latency after it; copies then spread about the due time, early as well
+as late, by that path's jitter (netem/SEMANTICS.md, "Send time and the release lead").
 
 Bad input from the network never raises out of `datagram_received`: oversize
 datagrams, send errors and ICMP errors are dropped, counted by reason in the

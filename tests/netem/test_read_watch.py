@@ -73,7 +73,7 @@ def test_busy_polling_reads_without_the_loops_wake_up_and_stops_after_its_window
         polling = watch._busy  # the first datagram starts the window
         for i in range(5):  # each one within the window extends it
             peer.sendto(b"next%d" % i, proxy_sock.getsockname())
-            await _until(lambda: len(got) == i + 2)
+            await _until(lambda n=i + 2: len(got) == n)
         await asyncio.sleep(0.1)  # > 30 ms without a datagram
         stopped = not watch._busy
         watch.close()
