@@ -104,3 +104,33 @@ def test_slip_estimation_recovers_constant_slip(left_slip, right_slip):
     b = 1 if high else 0
     assert learned[(0, b)] == pytest.approx(left_slip, abs=2.0)
     assert learned[(1, b)] == pytest.approx(right_slip, abs=2.0)
+
+
+def test_the_worlds_slip_counts_its_intervals_from_the_worlds_start():
+    # The real-time robot's world starts at the host's monotonic time (hours since boot): its
+    # first command drew one slip set per second of uptime (a 0.2-0.5 s first tick, which made
+    # the camera refuse the truth stream and the controller an observation at start).
+    class Counting:
+        """The generator, counting its draws."""
+
+        def __init__(self) -> None:
+            self.rng, self.draws = np.random.default_rng(7), 0
+
+        def normal(self, *args, **kwargs):
+            self.draws += 1
+            return self.rng.normal(*args, **kwargs)
+
+    def speeds(start_ns: int) -> tuple[list[tuple[float, float]], int]:
+        rng = Counting()
+        world = World(RobotParams(), Pose(0.0, 0.0, 0.0), WorldSlip(WORLD_SLIP, 1.0, rng), start_ns)  # type: ignore[arg-type]
+        out = []
+        for step in range(1, 40):
+            world.advance_to(start_ns + step * 100_000_000)  # 0.1 s steps: four intervals
+            world.set_command(300.0, 320.0)
+            out.append(world.actual)
+        return out, rng.draws
+
+    from_zero, draws_from_zero = speeds(0)
+    after_uptime, draws_after_uptime = speeds(36_000 * 10**9)  # a host up 10 hours
+    assert after_uptime == from_zero  # the same sequence: it depends on the seed only
+    assert draws_after_uptime == draws_from_zero == 4  # one set per interval, none for the uptime

@@ -19,6 +19,7 @@ class World:
         self.robot = robot
         self.slip = slip
         self.pose = start
+        self.start_ns = start_ns
         self.t_ns = start_ns
         self.commanded = (0.0, 0.0)  # v' in force
         self.actual = (0.0, 0.0)  # v = v' + a(v') in force
@@ -35,7 +36,10 @@ class World:
     def set_command(self, left_mm_s: float, right_mm_s: float) -> None:
         """New commanded speeds from now on; slip turns them into the real ones."""
         self.commanded = (left_mm_s, right_mm_s)
-        self.actual = self.slip.actual_speeds(self.t_ns * 1e-9, left_mm_s, right_mm_s)
+        # The slip's intervals count from the world's start, not from the clock's zero: the real-
+        # time robot's clock is the host's monotonic one, and counting from its zero drew one set
+        # per second of the host's uptime at the first command (0.2-0.5 s on a host up 10 h).
+        self.actual = self.slip.actual_speeds((self.t_ns - self.start_ns) * 1e-9, left_mm_s, right_mm_s)
 
     def pose_at(self, t_ns: int) -> Pose:
         """The pose at a time after the last step, without changing the state (what a camera sees)."""
