@@ -182,7 +182,9 @@ def main() -> int:
         "collection of the start-up's objects, a 13 ms and a 32 ms collection on the tick thread in the "
         "first 1.5 s, gone since the robot freezes them (`gc.freeze`; after that no collection above "
         "0.1 ms); waiting for the node's lock held by the loop thread, p99 6 µs, max 0.15 ms, gone since "
-        "the tick takes the lock before its spin. The rest is the wake-up itself, the same sleep and spin "
+        "the tick takes the lock before its spin; the first tick's 0.2-0.5 s (the world's slip drew one "
+        "set per second of the host's uptime at the first command), gone since it counts from the "
+        "world's start. The rest is the wake-up itself, the same sleep and spin "
         "as the floor's (and, not measured apart, the GIL when the loop thread holds it at that moment).\n"
     )
     print("| process | CPU (% of one core) |")
