@@ -16,11 +16,11 @@ OUTAGE = {"name": "camera outage 2 s", "kind": "kill", "node": "camera", "at_s":
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 
-@pytest.fixture(scope="module")
-def report(tmp_path_factory):
+@pytest.fixture  # per test (there is one): a rerun after a host stall gets a fresh soak run
+def report(tmp_path):
     config = resolve(None, [], duration_s=DURATION_S)
     schedule = Schedule.from_tree({"fault": [OUTAGE]}, DURATION_S)
-    out = tmp_path_factory.mktemp("soak-sensing")
+    out = tmp_path / "soak-sensing"
     report = soak(config, schedule, out)
     run = read_run(out, config)
     # The camera is back when its first frame after the restart leaves (a fresh process takes
