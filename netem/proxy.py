@@ -674,12 +674,11 @@ class ReadWatch:
     def _busy_poll(self) -> None:
         """Poll again at the loop's next turn while datagrams came within `busy_poll_ns`: the
         loop then never sleeps, so a datagram waits for no wake-up of this thread (tens of µs
-        on a virtual machine), at the cost of a core while traffic flows."""
+        on a virtual machine), at the cost of a core while traffic flows. (Yielding the CPU
+        between polls was tried: on two cores it did not make the tail any better.)"""
         now_ns = clock_ns()
         if self.poll_now():
             self._busy_until_ns = now_ns + self.busy_poll_ns
-        else:
-            os.sched_yield()
         if now_ns < self._busy_until_ns and self._epoll is not None:
             self._loop.call_soon(self._busy_poll)
         else:
