@@ -1,14 +1,15 @@
 """When a datagram the proxy sends crosses the interface: the kernel's transmit stamp.
 
 A capture (tcpdump) stamps a datagram inside the sender's `sendto`, where the kernel hands
-it to the device: on `lo` here 4-6 µs after the call begins on an idle path, 17-20 µs with
-a capture attached, tens of µs on a loaded host. Two things need that moment:
+it to the device: on `lo` here 4-12 µs after the call begins at 1 kpps, 17-22 µs under a
+capture in immediate mode (netem.capture), tens of µs on a loaded host. Two things need
+that moment:
 
 - `/stats`: a copy's delay is arrival to crossing, as a receiver on the wire sees it;
 - the release: a copy due at t should cross at t, so its release begins `lead_ns` earlier.
 
 The kernel reports it when asked (`SO_TIMESTAMPING`, the software transmit stamp, taken in
-the device's transmit routine beside the capture's tap: on `lo` the two agree to 0.2 µs).
+the device's transmit routine beside the capture's tap: on `lo` the two agree to 0.1-1 µs).
 A stamp costs a system call on the sending thread and wakes the event loop (it queues on
 the socket's error queue, which polls as an error), so a path asks for one at most every
 `STAMP_EVERY_NS`: every datagram at 1 kpps, a sample at higher rates. A send without a
