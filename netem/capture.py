@@ -15,7 +15,7 @@ it, at 1 kpps here). Buffered, the kernel hands tcpdump whole blocks, stamping e
 as it passes all the same; a block is handed over when full or after libpcap's timeout,
 so stopping waits `FLUSH_S` first. On `lo` a datagram is stamped where the kernel queues
 it for receipt, the same stamp the receiving socket's `SO_TIMESTAMPNS` reads.
-`read_pcap` reads the file `read_pcap` reads it (Ethernet or Linux "cooked" framing, IPv4/IPv6,
+`read_pcap` reads the file (Ethernet or Linux "cooked" framing, IPv4/IPv6,
 UDP only); `match_delays` pairs datagrams to the proxy with those it sent on.
 """
 

@@ -71,7 +71,7 @@ from numpy.typing import NDArray
 from netem.model import LinkModel, SharedServer
 from netem.profile import Profile, parse_profile
 from netem.scheduler import DEFAULT_SPIN_NS, DEFAULT_SWITCH_INTERVAL_S, ReleaseScheduler
-from netem.send_path import RX_STAMP_ANCILLARY_BYTES, SendPath, enable_tx_stamps, read_tx_stamp
+from netem.send_path import RX_STAMP_ANCILLARY_BYTES, TIMESPEC, SendPath, enable_tx_stamps, read_tx_stamp
 
 log = logging.getLogger(__name__)
 
@@ -97,10 +97,9 @@ READ_BATCH = 256
 # and the counter of datagrams dropped at the socket since it was opened.
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
-_TIMESPEC = struct.Struct("@ll")  # SO_TIMESTAMPNS(_OLD): two native longs
 _U32 = struct.Struct("=I")
 # (and room for a transmit-stamp option's copy where the kernel cannot leave it out: send_path)
-ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size) + RX_STAMP_ANCILLARY_BYTES
+ANCILLARY_BYTES = socket.CMSG_SPACE(TIMESPEC.size) + socket.CMSG_SPACE(_U32.size) + RX_STAMP_ANCILLARY_BYTES
 # How often the realtime-to-monotonic offset is measured again (a step of the wall
 # clock is then wrong for at most this long), and the change that counts as a step.
 CLOCK_RESAMPLE_NS = 100_000_000
@@ -212,8 +211,8 @@ class _RxSocket:
         clock (never after `read_ns`; `read_ns` without one), counting any kernel drops it reports."""
         arrival_ns = read_ns
         for _level, kind, cdata in ancdata:
-            if kind == SO_TIMESTAMPNS and len(cdata) >= _TIMESPEC.size:
-                sec, nsec = _TIMESPEC.unpack_from(cdata)
+            if kind == SO_TIMESTAMPNS and len(cdata) >= TIMESPEC.size:
+                sec, nsec = TIMESPEC.unpack_from(cdata)
                 arrival_ns = min(sec * 1_000_000_000 + nsec - offset_ns, read_ns)
             elif kind == SO_RXQ_OVFL and len(cdata) >= _U32.size:
                 self.saw_drops(_U32.unpack_from(cdata)[0])
@@ -666,6 +665,7 @@ class ReadWatch:
             self._epoll.close()
 
     def _ready(self) -> None:
+        # (Registered with the loop only where there is an epoll, as is the busy poll after it.)
         if self.poll_now() and self.busy_poll_ns and not self._busy:
             self._busy = True
             self._busy_until_ns = clock_ns() + self.busy_poll_ns
@@ -679,15 +679,14 @@ class ReadWatch:
         now_ns = clock_ns()
         if self.poll_now():
             self._busy_until_ns = now_ns + self.busy_poll_ns
-        if now_ns < self._busy_until_ns and self._epoll is not None:
+        if now_ns < self._busy_until_ns:
             self._loop.call_soon(self._busy_poll)
         else:
             self._busy = False
 
     def poll_now(self) -> int:
         """Read every socket that has datagrams now, without waiting; how many were ready."""
-        if self._epoll is None:
-            return 0
+        assert self._epoll is not None  # called only from the epoll's own callbacks
         ready = self._epoll.poll(0, READ_BATCH)
         for fd, mask in ready:
             entry = self._watched.get(fd)

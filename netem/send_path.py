@@ -51,9 +51,10 @@ TX_STAMP_REQUEST = [(socket.SOL_SOCKET, SO_TIMESTAMPING, struct.pack("=I", SOF_T
 # A stamp's error-queue message: a timestamp, the three stamps and the extended error with
 # the offender's address (IPv6 the largest), with room to spare.
 ERRQUEUE_ANCILLARY_BYTES = 512
-# A received datagram's extra control message where the kernel cannot filter it out.
-RX_STAMP_ANCILLARY_BYTES = socket.CMSG_SPACE(48)
-_TIMESPEC = struct.Struct("@ll")
+TIMESPEC = struct.Struct("@ll")  # a struct timespec: two native longs
+# A received datagram's extra control message (three timespecs) where the kernel cannot
+# filter it out.
+RX_STAMP_ANCILLARY_BYTES = socket.CMSG_SPACE(3 * TIMESPEC.size)
 
 STAMP_EVERY_NS = 500_000
 LEAD_WINDOW = 32
@@ -90,11 +91,22 @@ def read_tx_stamp(sock: socket.socket) -> int | None:
         except OSError:
             break  # a queued socket error (ICMP) is the next read's to report, as before
         for level, kind, cdata in ancdata:
-            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPING and len(cdata) >= _TIMESPEC.size:
-                sec, nsec = _TIMESPEC.unpack_from(cdata)  # [0]: software; [1], [2]: hardware
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPING and len(cdata) >= TIMESPEC.size:
+                sec, nsec = TIMESPEC.unpack_from(cdata)  # [0]: software; [1], [2]: hardware
                 if sec or nsec:
                     stamp = sec * 1_000_000_000 + nsec
     return stamp
+
+
+def _median_of_full_window(window: list[int], value: int) -> int | None:
+    """Add `value` to `window`; once it holds LEAD_WINDOW values, their median, and it starts afresh."""
+    window.append(value)
+    if len(window) < LEAD_WINDOW:
+        return None
+    window.sort()
+    median = window[len(window) // 2]
+    window.clear()
+    return median
 
 
 class SendPath:
@@ -165,7 +177,7 @@ class SendPath:
             if before_ns - STAMP_SLACK_NS <= crossed_ns <= after_ns + STAMP_SLACK_NS:
                 self.stamped += 1
                 self.learn(max(crossed_ns - before_ns, 0))
-                if due_ns is not None and before_ns <= due_ns + ON_TIME_SLACK_NS:
+                if before_ns <= due_ns + ON_TIME_SLACK_NS:
                     self.learn_lateness(crossed_ns - due_ns)
                 return crossed_ns
         self.missed += 1
@@ -182,23 +194,17 @@ class SendPath:
 
     def learn(self, latency_ns: int) -> None:
         """A stamped send crossed `latency_ns` after its call began."""
-        window = self._latencies
-        window.append(latency_ns)
         if not self.latency_ns:
             self.latency_ns = latency_ns
-        if len(window) >= LEAD_WINDOW:
-            window.sort()
-            self.latency_ns = window[len(window) // 2]
-            window.clear()
+        median_ns = _median_of_full_window(self._latencies, latency_ns)
+        if median_ns is not None:
+            self.latency_ns = median_ns
 
     def learn_lateness(self, lateness_ns: int) -> None:
         """A release whose send began on time crossed `lateness_ns` after its due time (< 0: early)."""
-        window = self._lateness
-        window.append(lateness_ns)
-        if len(window) >= LEAD_WINDOW:
-            window.sort()
-            self.lead_ns = min(max(self.lead_ns + window[len(window) // 2], 0), MAX_LEAD_NS)
-            window.clear()
+        median_ns = _median_of_full_window(self._lateness, lateness_ns)
+        if median_ns is not None:
+            self.lead_ns = min(max(self.lead_ns + median_ns, 0), MAX_LEAD_NS)
 
     def snapshot(self) -> dict[str, int | bool]:
         """What `/stats` shows of the path."""
