@@ -440,7 +440,7 @@ def main() -> int:
     print("\nA `/stats` delay far above the profile's is datagrams queued in the proxy's socket "
           f"receive buffer ({SOCKET_BUFFER_BYTES >> 20} MiB asked, about a second of these rates) "
           "while it waited for a CPU: counted from the kernel's receive timestamp, as a receiver "
-          "sees it. The empty profile forwards from the event loop's thread alone; with a delay, "
+          "sees it. The empty profile forwards from the listen socket's reading thread alone; with a delay, "
           "the release thread sends, so two threads share the work (and the host's CPUs).\n")  # fmt: skip
     if iperf:
         print(f"iperf3 3.x in UDP mode (`iperf3 -c 127.0.0.1 -p PORT -u -l 200 -b RATE×1600 -t 2 "

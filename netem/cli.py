@@ -210,8 +210,8 @@ def add_proxy_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="US",
         help="after each datagram, poll the sockets this long instead of sleeping (default 0: "
         "sleep; a value above the gap between datagrams keeps a core busy while traffic flows "
-        "and spares each datagram the event loop's wake-up, tens of µs on a virtual machine; "
-        "for a host with a core to spare)",
+        "and spares each datagram its reading thread's wake-up, tens of µs on a virtual "
+        "machine; for a host with a core to spare)",
     )
     parser.add_argument(
         "--log-level",

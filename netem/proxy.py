@@ -8,14 +8,21 @@ upstream sees one peer per client and its replies go back to that client.
 Mappings idle for `idle_timeout_s` (no datagram either way) are closed.
 
 Each direction is one link (`Link`): one LinkModel shared by every client, the
-way one netem qdisc is shared by every flow on an interface. The event loop
-reads datagrams, asks the model when each copy leaves, and hands the copies to
-the `ReleaseScheduler` thread, which sends them with the sockets' own `sendto`
-at the due time (see netem.scheduler for why not asyncio timers).
+way one netem qdisc is shared by every flow on an interface. Two threads read:
+the listen socket's own (`BlockingReader`), blocked in its read, so that a
+client's datagram wakes it straight out of it, and the read thread
+(`ReadThread`), which waits on every mapping's socket in one epoll (busy-polling,
+it polls the listen socket too, and is the only one). Each asks the model when
+each copy of a datagram leaves and hands the copies to the `ReleaseScheduler`
+thread, which sends them with the sockets' own `sendto` at the due time (see
+netem.scheduler for why not asyncio timers). The event loop serves the control
+API and closes idle mappings; what it changes that the reads use (profiles,
+mappings) it changes under the proxy's lock, which a reading thread holds for
+each wake-up's reads.
 
-Reading: each socket has a read callback (`ReadWatch`) that drains it
-with `recvmsg_into` into one preallocated buffer, up to `READ_BATCH` datagrams
-per wake-up, so a burst costs one loop iteration rather than one per datagram.
+Reading: each socket has a read callback that drains it with `recvmsg_into`
+into one preallocated buffer, up to `READ_BATCH` datagrams per wake-up, so a
+burst costs one wake-up rather than one per datagram.
 A datagram's arrival time is the kernel's receive timestamp (`SO_TIMESTAMPNS`),
 not the moment the loop got round to reading it: time spent in the socket's
 receive queue counts as delay the proxy added, as a receiver on the wire sees
@@ -52,6 +59,7 @@ import asyncio
 import bisect
 import contextlib
 import dataclasses
+import errno
 import logging
 import os
 import select
@@ -71,7 +79,15 @@ from numpy.typing import NDArray
 from netem.model import LinkModel, SharedServer
 from netem.profile import Profile, parse_profile
 from netem.scheduler import DEFAULT_SPIN_NS, DEFAULT_SWITCH_INTERVAL_S, ReleaseScheduler
-from netem.send_path import RX_STAMP_ANCILLARY_BYTES, TIMESPEC, SendPath, enable_tx_stamps, read_tx_stamp
+from netem.send_path import (
+    MSG_DONTWAIT,
+    MSG_TRUNC,
+    RX_STAMP_ANCILLARY_BYTES,
+    TIMESPEC,
+    SendPath,
+    enable_tx_stamps,
+    read_tx_stamp,
+)
 
 log = logging.getLogger(__name__)
 
@@ -89,8 +105,10 @@ DELAY_BIN_EDGES_MS = (0, 0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000
 # Percentiles are computed over the most recent samples only, to bound memory.
 RECENT_SAMPLES = 1 << 16
 EMPTY_PROFILE = parse_profile("")
-# Datagrams read per wake-up of a socket's read callback before the loop runs other work.
+# Datagrams read per wake-up of a socket's read callback before other sockets are read.
 READ_BATCH = 256
+# The read thread's wait when nothing comes (it wakes at once for a datagram or to stop).
+IDLE_WAIT_S = 1.0
 
 # Linux's socket option numbers (asm-generic; the same on x86, arm, riscv), which the
 # socket module does not export: the receive timestamp as a timespec of CLOCK_REALTIME,
@@ -193,13 +211,15 @@ def proc_socket_drops() -> dict[int, int]:
 
 
 class _RxSocket:
-    """A socket the proxy reads: its inode and the kernel drop counter last seen on it."""
+    """A socket the proxy reads: the buffer its reader reads into, its inode and the kernel drop
+    counter last seen on it."""
 
-    __slots__ = ("sock", "inode", "drops_seen", "link")
+    __slots__ = ("sock", "inode", "drops_seen", "link", "view")
 
-    def __init__(self, sock: socket.socket, link: Link) -> None:
+    def __init__(self, sock: socket.socket, link: Link, view: memoryview) -> None:
         self.sock = sock
         self.link = link
+        self.view = view  # shared by every socket one thread reads, one datagram at a time
         self.drops_seen = 0
         try:
             self.inode = os.fstat(sock.fileno()).st_ino
@@ -280,7 +300,7 @@ class RateLimitedLog:
 
 
 class DirectionStats:
-    """Counters of one direction; updated from the loop and the release thread under one lock."""
+    """Counters of one direction; updated from the read and the release thread under one lock."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
@@ -402,8 +422,11 @@ class Link:
         server: SharedServer | None = None,
         kernel_clock: KernelClock | None = None,
         stray_stamps: dict[int, int] | None = None,
+        lock: threading.RLock | None = None,
     ) -> None:
         self.name = name
+        # Held by the read thread while it offers datagrams (the proxy's, shared by both links).
+        self.lock = threading.RLock() if lock is None else lock
         self.stats = DirectionStats()
         self.scheduler = scheduler
         self.events = events
@@ -423,19 +446,20 @@ class Link:
         return self._profile
 
     def set_profile(self, profile: Profile, rng: np.random.Generator | None = None) -> None:
-        """Replace the profile; applies from the next datagram. Loop thread only.
+        """Replace the profile; applies from the next datagram. Any thread (under `lock`).
 
         With `rng`, a new model starts from that generator (as at start); without, the model
         carries its state over (`LinkModel.set_profile`).
         """
-        self._profile = profile
-        self._passthrough = is_passthrough(profile)
-        if rng is None and hasattr(self.model, "set_profile"):
-            self.model.set_profile(profile)
-        else:
-            # (a model substituted in a test may have no set_profile: start afresh from the link's rng)
-            self._rng = rng if rng is not None else self._rng
-            self.model = LinkModel(profile, self._rng, self.server)
+        with self.lock:
+            self._profile = profile
+            self._passthrough = is_passthrough(profile)
+            if rng is None and hasattr(self.model, "set_profile"):
+                self.model.set_profile(profile)
+            else:
+                # (a model substituted in a test may have no set_profile: start afresh from the link's rng)
+                self._rng = rng if rng is not None else self._rng
+                self.model = LinkModel(profile, self._rng, self.server)
 
     def count_drop(self, reason: str, n: int = 1) -> None:
         """Count `n` datagrams dropped before the model saw them (oversize, socket overflow, ...)."""
@@ -444,7 +468,7 @@ class Link:
             self.stats.dropped[reason] += n
 
     def offer_many(self, batch: list[Arrival]) -> None:
-        """The datagrams of one wake-up, in arrival order. Loop thread only."""
+        """The datagrams of one wake-up, in arrival order. Under `lock` (the read thread)."""
         if self.can_forward_now():
             self._forward_now(batch)
             return
@@ -455,7 +479,7 @@ class Link:
             self.scheduler.submit_many(due, self._release, self._dropped)
 
     def can_forward_now(self) -> bool:
-        """Whether a datagram may leave at once from the loop thread (see `send_now`)."""
+        """Whether a datagram may leave at once from the read thread (see `send_now`)."""
         return self._passthrough and type(self.model) is LinkModel and self.scheduler.idle()
 
     def _forward_now(self, batch: list[Arrival]) -> None:
@@ -473,7 +497,7 @@ class Link:
         addr: Sockaddr | None,
         results: list[tuple[int, int] | str],
     ) -> None:
-        """The empty profile with nothing queued: send at once, from this thread (loop thread only).
+        """The empty profile with nothing queued: send at once, from this thread (under `lock`).
 
         What the model would say (one copy, due on arrival) is known, so the model and the
         scheduler are skipped; the outcome goes onto `results` ((arrival_ns, sent_ns) or a
@@ -513,7 +537,7 @@ class Link:
         mapping: Mapping | None,
         due: list[tuple[int, _Copy]] | None = None,
     ) -> None:
-        """A datagram arrived for this direction at `now_ns`. Loop thread only.
+        """A datagram arrived for this direction at `now_ns`. Under `lock` (the read thread).
 
         Its copies go to the scheduler, or with `due` onto that list for the caller to submit.
         """
@@ -605,96 +629,186 @@ class Link:
                 copy.mapping.pending -= 1
 
 
-class ReadWatch:
-    """The proxy's sockets, watched through an epoll of its own that the event loop watches.
+# One datagram as `recvmsg_into` gives it: its size, ancillary data, flags and sender.
+Received = tuple[int, list[tuple[int, int, bytes]], int, Any]
 
-    Not `loop.add_reader` on each socket: libuv (uvloop) stops polling a socket for good
-    when the kernel reports an error condition on it, and a socket with a transmit stamp in
-    its error queue polls as one (netem.send_path). An epoll descriptor never polls as an
-    error. A socket with datagrams is read by its callback; one that polls as an error alone
-    has its error queue drained (a stamp no send picked up, which would otherwise keep the
-    loop awake) and its pending error cleared. Without epoll (not Linux) each socket is
-    watched by the loop directly.
+
+class BlockingReader:
+    """One socket, read by a thread of its own blocked in `recvmsg_into` on it.
+
+    The listen socket's reader (the up direction), unless the proxy busy-polls: a datagram
+    then wakes this thread straight out of its read, which at 1 kpps here comes 20-25 µs
+    sooner than a wake-up through an epoll and its dispatch (netem/SEMANTICS.md). The
+    socket is put in blocking mode; every other call on it passes MSG_DONTWAIT. The
+    datagram read goes to `callback` under `lock`, which reads on without waiting.
+    `close` wakes the read by shutting the socket's receiving side.
+    """
+
+    def __init__(
+        self,
+        sock: socket.socket,
+        view: memoryview,
+        callback: Any,
+        lock: threading.RLock,
+        events: RateLimitedLog,
+    ) -> None:
+        self.sock = sock
+        self._view = view
+        self._callback = callback
+        self.lock = lock
+        self._events = events
+        self._running = True
+        sock.setblocking(True)
+        self._thread: threading.Thread | None = threading.Thread(
+            target=self._run, name="netem-listen", daemon=True
+        )
+        self._thread.start()
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread (not holding `lock`, which a last datagram may wait for)."""
+        if self._thread is None:
+            return
+        self._running = False
+        # Wakes the blocked read (Linux does so on an unconnected UDP socket too, while it
+        # reports ENOTCONN); the socket still sends.
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RD)
+        self._thread.join(timeout_s)
+        self._thread = None
+
+    def _run(self) -> None:
+        recv, buffers, lock = self.sock.recvmsg_into, [self._view], self.lock
+        while self._running:
+            try:
+                first: Received = recv(buffers, ANCILLARY_BYTES)
+            except OSError as exc:
+                if not self._running or exc.errno == errno.EBADF:
+                    return
+                # An ICMP error about an earlier datagram comes as the next read's error.
+                self._events.warning("icmp_error", "listen socket: %s", exc)
+                continue
+            if not self._running:
+                return
+            try:
+                with lock:
+                    self._callback(first)
+            except Exception as exc:  # whatever went wrong, the thread reads on
+                self._events.warning("internal_error", "listen reader: %s: %s", type(exc).__name__, exc)
+
+
+class ReadThread:
+    """The proxy's sockets, read by a thread of its own that waits on them in one epoll.
+
+    Not the event loop: a datagram that wakes the loop passes through the loop's own
+    epoll and its dispatch before its read, and uvloop (libuv) stops polling a socket for
+    good once it polls as an error, which a transmit stamp in its error queue makes it
+    (netem.send_path), so each socket had to be watched through a second epoll as well.
+    Measured through a capture at 1 kpps: from the wake-up to the read, 24 µs of the empty
+    profile's 70 that way, most of it gone this way (netem/SEMANTICS.md). This thread's wait
+    returns the sockets with datagrams, and each is read at once by its callback. One that
+    polls as an error alone has its error queue drained (a stamp no send picked up, which
+    would otherwise wake the thread again at once) and its pending error cleared.
+
+    A wake-up's reads run under `lock`, which whatever changes what they use (a profile, the
+    mappings) takes too. With `busy_poll_ns` the thread polls without waiting for that long
+    after each datagram: a datagram then waits for no wake-up of the thread (tens of µs on a
+    virtual machine), at the cost of a core while traffic flows. Without epoll (not Linux)
+    each socket is watched by the event loop instead, whose thread then runs the callbacks.
     """
 
     def __init__(
         self,
         loop: asyncio.AbstractEventLoop,
         events: RateLimitedLog,
+        lock: threading.RLock | None = None,
         stray: dict[int, int] | None = None,
         busy_poll_ns: int = 0,
     ) -> None:
         self._loop = loop
         self._events = events
+        self.lock = threading.RLock() if lock is None else lock
         self.busy_poll_ns = busy_poll_ns
         self._busy_until_ns = 0
-        self._busy = False  # a busy poll is scheduled
         self.stray: dict[int, int] = {} if stray is None else stray  # for the send that asked
+        self.stray_stamps = 0  # stamps drained here, not by the send that asked
         self._watched: dict[int, tuple[socket.socket, Any, tuple[Any, ...]]] = {}
         self._epoll = select.epoll() if hasattr(select, "epoll") else None
-        self.stray_stamps = 0  # stamps drained by the loop, not by the send that asked
+        self._thread: threading.Thread | None = None
+        self._running = False
         if self._epoll is not None:
-            loop.add_reader(self._epoll.fileno(), self._ready)
+            self._wake_fd = os.eventfd(0, os.EFD_NONBLOCK | os.EFD_CLOEXEC)  # close() wakes the wait
+            self._epoll.register(self._wake_fd, select.EPOLLIN)
+            self._running = True
+            self._thread = threading.Thread(target=self._run, name="netem-read", daemon=True)
+            self._thread.start()
+
+    @property
+    def busy_polling(self) -> bool:
+        """Whether the thread polls without waiting now (a datagram came within `busy_poll_ns`)."""
+        return clock_ns() < self._busy_until_ns
 
     def watch(self, sock: socket.socket, callback: Any, *args: Any) -> None:
         """Call `callback(*args)` whenever `sock` has datagrams to read."""
         fd = sock.fileno()
-        self._watched[fd] = (sock, callback, args)
-        if self._epoll is None:
-            self._loop.add_reader(fd, callback, *args)
-        else:
-            self._epoll.register(fd, select.EPOLLIN)
+        with self.lock:
+            self._watched[fd] = (sock, callback, args)
+            if self._epoll is None:
+                self._loop.add_reader(fd, callback, *args)
+            else:
+                self._epoll.register(fd, select.EPOLLIN)
 
     def unwatch(self, sock: socket.socket) -> None:
         """Stop watching `sock` (before it is closed)."""
         fd = sock.fileno()
-        if self._watched.pop(fd, None) is None or fd < 0:
-            return
-        if self._epoll is None:
-            self._loop.remove_reader(fd)
-        else:
-            with contextlib.suppress(OSError):
-                self._epoll.unregister(fd)
+        with self.lock:
+            if self._watched.pop(fd, None) is None or fd < 0:
+                return
+            if self._epoll is None:
+                self._loop.remove_reader(fd)
+            else:
+                with contextlib.suppress(OSError, ValueError):
+                    self._epoll.unregister(fd)
 
-    def close(self) -> None:
-        """Stop watching everything."""
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread (not holding `lock`, which a last wake-up may wait for), stop watching."""
+        if self._thread is not None:
+            self._running = False
+            os.eventfd_write(self._wake_fd, 1)
+            self._thread.join(timeout_s)
+            self._thread = None
         for sock, _, _ in list(self._watched.values()):
             self.unwatch(sock)
-        if self._epoll is not None:
-            self._loop.remove_reader(self._epoll.fileno())
+        if self._epoll is not None and not self._epoll.closed:
             self._epoll.close()
+            os.close(self._wake_fd)
 
-    def _ready(self) -> None:
-        # (Registered with the loop only where there is an epoll, as is the busy poll after it.)
-        if self.poll_now() and self.busy_poll_ns and not self._busy:
-            self._busy = True
-            self._busy_until_ns = clock_ns() + self.busy_poll_ns
-            self._loop.call_soon(self._busy_poll)
+    def _run(self) -> None:
+        epoll, lock = self._epoll, self.lock
+        assert epoll is not None  # the thread runs only where there is one
+        while self._running:
+            wait_s = 0.0 if self.busy_poll_ns and clock_ns() < self._busy_until_ns else IDLE_WAIT_S
+            try:
+                ready = epoll.poll(wait_s, READ_BATCH)
+                if not ready or not self._running:
+                    continue
+                with lock:
+                    got = self._read(ready)
+                if got and self.busy_poll_ns:
+                    self._busy_until_ns = clock_ns() + self.busy_poll_ns
+            except Exception as exc:  # whatever went wrong, the thread reads on
+                self._events.warning("internal_error", "read thread: %s: %s", type(exc).__name__, exc)
 
-    def _busy_poll(self) -> None:
-        """Poll again at the loop's next turn while datagrams came within `busy_poll_ns`: the
-        loop then never sleeps, so a datagram waits for no wake-up of this thread (tens of µs
-        on a virtual machine), at the cost of a core while traffic flows. (Yielding the CPU
-        between polls was tried: on two cores it did not make the tail any better.)"""
-        now_ns = clock_ns()
-        if self.poll_now():
-            self._busy_until_ns = now_ns + self.busy_poll_ns
-        if now_ns < self._busy_until_ns:
-            self._loop.call_soon(self._busy_poll)
-        else:
-            self._busy = False
-
-    def poll_now(self) -> int:
-        """Read every socket that has datagrams now, without waiting; how many were ready."""
-        assert self._epoll is not None  # called only from the epoll's own callbacks
-        ready = self._epoll.poll(0, READ_BATCH)
+    def _read(self, ready: list[tuple[int, int]]) -> bool:
+        """Run the callbacks of the sockets in `ready`; whether any had datagrams."""
+        got = False
         for fd, mask in ready:
             entry = self._watched.get(fd)
             if entry is None:
-                continue
+                continue  # the wake-up's descriptor, or a socket closed since the wait returned
             sock, callback, args = entry
             try:
                 if mask & select.EPOLLIN:
+                    got = True
                     callback(*args)
                 elif mask & select.EPOLLERR:
                     stamp = read_tx_stamp(sock)
@@ -704,7 +818,7 @@ class ReadWatch:
                     sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)  # reading it clears it
             except Exception as exc:  # one socket's trouble must not stop the others' reads
                 self._events.warning("internal_error", "reading fd %d: %s: %s", fd, type(exc).__name__, exc)
-        return len(ready)
+        return got
 
 
 class Mapping:
@@ -715,7 +829,7 @@ class Mapping:
         self.sock = sock
         self.last_active_ns = now_ns
         self.pending = 0  # copies in the scheduler that use this mapping's socket
-        self.reading = False  # its socket is watched for reading (`ReadWatch`)
+        self.reading = False  # its socket is watched for reading (`ReadThread`)
         self.rx: _RxSocket | None = None
 
 
@@ -726,14 +840,25 @@ class UdpProxy:
         self.config = config
         self.events = RateLimitedLog(log)
         self.scheduler = ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns)
+        # Held by the read thread for each wake-up's reads, and by whatever else changes what
+        # they use (profiles, mappings) or reads it whole (statistics): reentrant, as those nest.
+        self.lock = threading.RLock()
         self.kernel_clock = KernelClock()
-        self._stray_stamps: dict[int, int] = {}  # transmit stamps the loop drained, by descriptor
+        self._stray_stamps: dict[int, int] = {}  # transmit stamps the read thread drained, by descriptor
         up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
         # One process carries both directions, so a shared medium is one server object.
         server = SharedServer() if config.shared_medium else None
         self.up, self.down = (
             Link(
-                name, profile, rng, self.scheduler, self.events, server, self.kernel_clock, self._stray_stamps
+                name,
+                profile,
+                rng,
+                self.scheduler,
+                self.events,
+                server,
+                self.kernel_clock,
+                self._stray_stamps,
+                self.lock,
             )
             for name, profile, rng in (
                 ("up", config.up_profile, up_rng),
@@ -748,14 +873,16 @@ class UdpProxy:
         self.kernel_drop_counter = False  # ... and SO_RXQ_OVFL
         self._listen_sock: socket.socket | None = None
         self._listen_rx: _RxSocket | None = None
-        # One receive buffer for every socket: datagrams are copied out of it at their size.
-        self._rx_buffer = bytearray(min(config.max_datagram_bytes, MAX_UDP_PAYLOAD_BYTES) + 1)
-        self._rx_view = memoryview(self._rx_buffer)
+        # One receive buffer per reading thread: datagrams are copied out of it at their size.
+        rx_bytes = min(config.max_datagram_bytes, MAX_UDP_PAYLOAD_BYTES) + 1
+        self._rx_view = memoryview(bytearray(rx_bytes))  # the read thread's
+        self._listen_view = memoryview(bytearray(rx_bytes))  # the listen socket's own reader's
+        self._listen_reader: BlockingReader | None = None
         self._upstream_sockaddr: Sockaddr | None = None
         self._upstream_family: int = socket.AF_INET
         self._expiry_task: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._watch: ReadWatch | None = None
+        self._watch: ReadThread | None = None
 
     @property
     def links(self) -> dict[str, Link]:
@@ -789,10 +916,18 @@ class UdpProxy:
         self.kernel_timestamps, self.kernel_drop_counter = enable_rx_options(sock)
         sock.bind(sockaddr)
         self._listen_sock = sock
-        self._listen_rx = _RxSocket(sock, self.up)
-        self._watch = ReadWatch(self._loop, self.events, self._stray_stamps, self.config.busy_poll_ns)
-        self._watch.watch(sock, self._read_listen)
         self.scheduler.start()
+        self._watch = ReadThread(
+            self._loop, self.events, self.lock, self._stray_stamps, self.config.busy_poll_ns
+        )
+        if self.config.busy_poll_ns:  # the polling thread reads every socket: no wake-up to spare
+            self._listen_rx = _RxSocket(sock, self.up, self._rx_view)
+            self._watch.watch(sock, self._read_listen)
+        else:
+            self._listen_rx = _RxSocket(sock, self.up, self._listen_view)
+            self._listen_reader = BlockingReader(
+                sock, self._listen_view, self._read_listen, self.lock, self.events
+            )
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
 
     async def stop(self) -> None:
@@ -801,18 +936,23 @@ class UdpProxy:
             self._expiry_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._expiry_task
-        self.scheduler.stop()
-        for mapping in list(self.mappings.values()):
-            self._close_mapping(mapping)
+        # First: no read may use a socket closed below.
+        if self._listen_reader is not None:
+            self._listen_reader.close()
         if self._watch is not None:
             self._watch.close()
+        self.scheduler.stop()
+        with self.lock:
+            for mapping in list(self.mappings.values()):
+                self._close_mapping(mapping)
         if self._listen_sock is not None and self._listen_sock.fileno() >= 0:
             self._listen_sock.close()
 
     # -- reading --------------------------------------------------------------
 
-    def _drain(self, rx: _RxSocket) -> Iterator[tuple[bytes, Sockaddr, int]]:
-        """Read up to READ_BATCH datagrams from `rx`: each with its sender and kernel arrival time.
+    def _drain(self, rx: _RxSocket, first: Received | None = None) -> Iterator[tuple[bytes, Sockaddr, int]]:
+        """Read up to READ_BATCH datagrams from `rx` (after `first`, already read into its buffer):
+        each with its sender and kernel arrival time.
 
         A generator, so that a datagram that may leave at once does so before the next read
         (the last of which finds the socket empty: a system call and an exception).
@@ -822,21 +962,25 @@ class UdpProxy:
         kclock.refresh(read_ns)
         offset_ns = kclock.offset_ns
         recv = rx.sock.recvmsg_into
-        buffers = [self._rx_view]
-        view = self._rx_view
+        view = rx.view
+        buffers = [view]
         limit = self.config.max_datagram_bytes
         for _ in range(READ_BATCH):
-            try:
-                nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                # An ICMP error (port unreachable when the upstream is down) is reported on
-                # the next read: not a datagram, just noted.
-                self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
-                continue
+            if first is not None:
+                nbytes, ancdata, flags, addr = first
+                first = None
+            else:
+                try:
+                    nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:
+                    # An ICMP error (port unreachable when the upstream is down) is reported on
+                    # the next read: not a datagram, just noted.
+                    self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
+                    continue
             arrival_ns = rx.arrival_ns(ancdata, offset_ns, read_ns)
-            if nbytes > limit or flags & socket.MSG_TRUNC:
+            if nbytes > limit or flags & MSG_TRUNC:
                 rx.link.count_drop("oversize")
                 self.events.warning("oversize", "more than %d bytes on the %s socket", limit, rx.link.name)
                 continue
@@ -849,8 +993,9 @@ class UdpProxy:
             link.count_drop("internal_error", len(batch))
             self.events.warning("internal_error", "%s batch: %s: %s", link.name, type(exc).__name__, exc)
 
-    def _forward_listen(self, rx: _RxSocket) -> None:
-        """The empty profile with nothing queued: each datagram is sent on before anything else.
+    def _forward_listen(self, rx: _RxSocket, first: Received | None = None) -> None:
+        """The empty profile with nothing queued: each datagram (`first`, already read, then the
+        ones `rx` holds) is sent on before anything else.
 
         The send comes straight after its read, from the receive buffer (no copy), with one
         clock read between them (the send time, which also bounds the kernel's arrival stamp);
@@ -860,7 +1005,7 @@ class UdpProxy:
         mono = time.monotonic_ns  # clock_ns() without the call through it
         offset_ns = self.kernel_clock.offset_ns
         recv = rx.sock.recvmsg_into
-        view = self._rx_view
+        view = rx.view
         buffers = [view]
         limit = self.config.max_datagram_bytes
         mappings = self.mappings
@@ -870,17 +1015,21 @@ class UdpProxy:
         results: list[tuple[int, int] | str] = []
         read_ns = 0
         for _ in range(READ_BATCH):
-            try:
-                nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
-                continue
+            if first is not None:
+                nbytes, ancdata, flags, addr = first
+                first = None
+            else:
+                try:
+                    nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError as exc:
+                    self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
+                    continue
             read_ns = mono()
             mapping = mappings.get(addr)
             outcome: str | None = "unsent"
-            if mapping is not None and nbytes <= limit and not flags & socket.MSG_TRUNC:
+            if mapping is not None and nbytes <= limit and not flags & MSG_TRUNC:
                 try:
                     mapping.sock.sendto(view[:nbytes], upstream)
                     sent_ns = (read_ns + mono()) // 2  # the middle of the call (see SendPath.estimate)
@@ -894,7 +1043,7 @@ class UdpProxy:
                 mapping.last_active_ns = arrival_ns  # type: ignore[union-attr]  # sent: it exists
                 results.append((arrival_ns, sent_ns))
                 continue
-            if nbytes > limit or flags & socket.MSG_TRUNC:
+            if nbytes > limit or flags & MSG_TRUNC:
                 up.count_drop("oversize")
                 self.events.warning("oversize", "more than %d bytes on the %s socket", limit, rx.link.name)
                 continue
@@ -917,14 +1066,14 @@ class UdpProxy:
         if read_ns:
             self.kernel_clock.refresh(read_ns)  # after the sends: this wake-up used the last offset
 
-    def _read_listen(self) -> None:
+    def _read_listen(self, first: Received | None = None) -> None:
         assert self._listen_rx is not None  # registered by start()
         up = self.up
         if up.can_forward_now():
-            self._forward_listen(self._listen_rx)
+            self._forward_listen(self._listen_rx, first)
             return
         arrivals: list[Arrival] = []
-        for data, addr, arrival_ns in self._drain(self._listen_rx):
+        for data, addr, arrival_ns in self._drain(self._listen_rx, first):
             try:
                 mapping = self.mappings.get(addr)
                 if mapping is None:
@@ -963,29 +1112,31 @@ class UdpProxy:
 
     def from_client(self, data: bytes, addr: Sockaddr, arrival_ns: int | None = None) -> None:
         """A datagram from a client (arrived at `arrival_ns`, default now): into the up direction."""
-        now_ns = clock_ns() if arrival_ns is None else arrival_ns
-        if len(data) > self.config.max_datagram_bytes:
-            self.up.count_drop("oversize")
-            self.events.warning("oversize", "%d bytes from %s", len(data), addr)
-            return
-        mapping = self.mappings.get(addr)
-        if mapping is None:
-            mapping = self._open_mapping(addr, now_ns)
-            if mapping is None:
+        with self.lock:
+            now_ns = clock_ns() if arrival_ns is None else arrival_ns
+            if len(data) > self.config.max_datagram_bytes:
+                self.up.count_drop("oversize")
+                self.events.warning("oversize", "%d bytes from %s", len(data), addr)
                 return
-        mapping.last_active_ns = now_ns
-        self.up.offer(data, now_ns, mapping.sock, self._upstream_sockaddr, mapping)
+            mapping = self.mappings.get(addr)
+            if mapping is None:
+                mapping = self._open_mapping(addr, now_ns)
+                if mapping is None:
+                    return
+            mapping.last_active_ns = now_ns
+            self.up.offer(data, now_ns, mapping.sock, self._upstream_sockaddr, mapping)
 
     def from_upstream(self, data: bytes, mapping: Mapping, arrival_ns: int | None = None) -> None:
         """A reply from the upstream on a mapping's socket: into the down direction, to its client."""
-        now_ns = clock_ns() if arrival_ns is None else arrival_ns
-        if len(data) > self.config.max_datagram_bytes:
-            self.down.count_drop("oversize")
-            self.events.warning("oversize", "%d bytes from upstream", len(data))
-            return
-        mapping.last_active_ns = now_ns
-        assert self._listen_sock is not None  # replies come only once started
-        self.down.offer(data, now_ns, self._listen_sock, mapping.client_addr, None)
+        with self.lock:
+            now_ns = clock_ns() if arrival_ns is None else arrival_ns
+            if len(data) > self.config.max_datagram_bytes:
+                self.down.count_drop("oversize")
+                self.events.warning("oversize", "%d bytes from upstream", len(data))
+                return
+            mapping.last_active_ns = now_ns
+            assert self._listen_sock is not None  # replies come only once started
+            self.down.offer(data, now_ns, self._listen_sock, mapping.client_addr, None)
 
     # -- NAT mappings -----------------------------------------------------------
 
@@ -1018,7 +1169,7 @@ class UdpProxy:
             self.events.warning("upstream_unreachable", "%s", exc)
             return None
         mapping = Mapping(addr, sock, now_ns)
-        mapping.rx = _RxSocket(sock, self.down)
+        mapping.rx = _RxSocket(sock, self.down, self._rx_view)
         self.mappings[addr] = mapping
         assert self._watch is not None  # set by start(), before any mapping opens
         self._watch.watch(sock, self._read_upstream, mapping, mapping.rx)
@@ -1034,12 +1185,15 @@ class UdpProxy:
 
     def expire_idle(self, now_ns: int) -> int:
         """Close mappings idle longer than the timeout (none with copies still due)."""
-        limit_ns = int(self.config.idle_timeout_s * 1e9)
-        idle = [m for m in self.mappings.values() if now_ns - m.last_active_ns > limit_ns and m.pending == 0]
-        for mapping in idle:
-            self._close_mapping(mapping)
-        self.expired_mappings += len(idle)
-        return len(idle)
+        with self.lock:
+            limit_ns = int(self.config.idle_timeout_s * 1e9)
+            idle = [
+                m for m in self.mappings.values() if now_ns - m.last_active_ns > limit_ns and m.pending == 0
+            ]
+            for mapping in idle:
+                self._close_mapping(mapping)
+            self.expired_mappings += len(idle)
+            return len(idle)
 
     async def _expire_idle_mappings(self) -> None:
         period_s = min(max(self.config.idle_timeout_s / 4, 0.05), 5.0)
@@ -1051,20 +1205,21 @@ class UdpProxy:
 
     def reset(self) -> None:
         """Zero the statistics and restore the profiles (and seeds) the proxy started with."""
-        up_rng, down_rng = (
-            np.random.default_rng(s) for s in np.random.SeedSequence(self.config.seed).spawn(2)
-        )
-        if self.config.shared_medium:
-            self.up.server = self.down.server = SharedServer()  # idle again, as at start
-        self.up.set_profile(self.config.up_profile, up_rng)
-        self.down.set_profile(self.config.down_profile, down_rng)
-        self.scheduler.reset_errors()
-        self.scheduler.start()  # a no-op while the release thread runs, as it always should
-        for link in self.links.values():
-            with link.stats.lock:
-                queued = link.stats.queue_depth
-                link.stats.reset()
-                link.stats.queue_depth = queued  # copies still due are still queued
+        with self.lock:
+            up_rng, down_rng = (
+                np.random.default_rng(s) for s in np.random.SeedSequence(self.config.seed).spawn(2)
+            )
+            if self.config.shared_medium:
+                self.up.server = self.down.server = SharedServer()  # idle again, as at start
+            self.up.set_profile(self.config.up_profile, up_rng)
+            self.down.set_profile(self.config.down_profile, down_rng)
+            self.scheduler.reset_errors()
+            self.scheduler.start()  # a no-op while the release thread runs, as it always should
+            for link in self.links.values():
+                with link.stats.lock:
+                    queued = link.stats.queue_depth
+                    link.stats.reset()
+                    link.stats.queue_depth = queued  # copies still due are still queued
 
     def sync_socket_drops(self) -> None:
         """Count drops the kernel made at the sockets since their last datagram (/proc/net/udp).
@@ -1082,7 +1237,8 @@ class UdpProxy:
 
     def stats(self) -> dict[str, Any]:
         """Uptime, mappings and both directions' statistics, as JSON-ready data."""
-        self.sync_socket_drops()
+        with self.lock:  # the read thread opens mappings and counts drops
+            self.sync_socket_drops()
         kclock = self.kernel_clock
         return {
             "rx_timestamps": "kernel" if self.kernel_timestamps else "event_loop",

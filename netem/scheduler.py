@@ -63,7 +63,7 @@ DEFAULT_SPIN_NS = 200_000  # the most a release may spin
 MIN_WAKE_EARLY_NS = 20_000
 WAKE_MARGIN_NS = 10_000
 OVERSHOOT_WINDOW = 64
-# While the release thread waits for the GIL, the event loop thread may hold it
+# While the release thread waits for the GIL, another thread (reading, the event loop) may hold it
 # for up to the interpreter's switch interval (5 ms by default). The proxy lowers
 # it so a release is never held up by more than this.
 DEFAULT_SWITCH_INTERVAL_S = 50e-6

@@ -45,7 +45,13 @@ SOF_TIMESTAMPING_TX_SOFTWARE = 1 << 1
 SOF_TIMESTAMPING_SOFTWARE = 1 << 4
 SOF_TIMESTAMPING_OPT_TSONLY = 1 << 11  # the stamp alone, not a copy of the datagram
 SOF_TIMESTAMPING_OPT_RX_FILTER = 1 << 17  # no stamp on received datagrams (Linux 5.12+)
-MSG_ERRQUEUE = getattr(socket, "MSG_ERRQUEUE", 0x2000)
+# Plain ints, not the socket module's MsgFlag members: an operator on an IntFlag runs the enum
+# module's Python code (0.6 µs warm here, several after a wake-up), on every datagram.
+MSG_ERRQUEUE = int(getattr(socket, "MSG_ERRQUEUE", 0x2000))
+# Every send is non-blocking whatever the socket's mode: the listen socket blocks for its reads
+# (netem.proxy.BlockingReader), and a full send buffer must drop a datagram, not stall a thread.
+MSG_DONTWAIT = int(getattr(socket, "MSG_DONTWAIT", 0x40))
+MSG_TRUNC = int(getattr(socket, "MSG_TRUNC", 0x20))  # a datagram longer than the buffer
 # The per-send request (a control message of sendmsg, Linux 4.17+).
 TX_STAMP_REQUEST = [(socket.SOL_SOCKET, SO_TIMESTAMPING, struct.pack("=I", SOF_TIMESTAMPING_TX_SOFTWARE))]
 # A stamp's error-queue message: a timestamp, the three stamps and the extended error with
@@ -85,7 +91,7 @@ def read_tx_stamp(sock: socket.socket) -> int | None:
     stamp = None
     for _ in range(8):  # a few stale ones at most (a send that was stamped after its call)
         try:
-            _, ancdata, _, _ = sock.recvmsg(1, ERRQUEUE_ANCILLARY_BYTES, MSG_ERRQUEUE | socket.MSG_DONTWAIT)
+            _, ancdata, _, _ = sock.recvmsg(1, ERRQUEUE_ANCILLARY_BYTES, MSG_ERRQUEUE | MSG_DONTWAIT)
         except (BlockingIOError, InterruptedError):
             break
         except OSError:
@@ -112,7 +118,7 @@ def _median_of_full_window(window: list[int], value: int) -> int | None:
 class SendPath:
     """Sends a link's datagrams and says when each crossed; learns the lead of its releases.
 
-    Used by one thread at a time (the release thread, or the loop thread when the link
+    Used by one thread at a time (the release thread, or a reading thread when the link
     forwards at once, which it does only while nothing is queued).
     """
 
@@ -134,7 +140,7 @@ class SendPath:
         self.stamped = 0  # sends timed by the kernel's stamp
         self.missed = 0  # sends that asked for a stamp and found none of their own
         self.enabled = enabled  # whether sends still ask
-        # Stamps the event loop drained, by socket descriptor (netem.proxy.ReadWatch).
+        # Stamps the read thread drained, by socket descriptor (netem.proxy.ReadThread).
         self.stray: dict[int, int] = {} if stray is None else stray
         self._next_stamp_ns = 0
         self._latencies: list[int] = []
@@ -153,16 +159,16 @@ class SendPath:
         before_ns = _monotonic_ns()
         if due_ns is None or not self.enabled or before_ns < self._next_stamp_ns:
             if addr is None:
-                sock.send(data)
+                sock.send(data, MSG_DONTWAIT)
             else:
-                sock.sendto(data, addr)
+                sock.sendto(data, MSG_DONTWAIT, addr)
             return self.estimate(before_ns, _monotonic_ns() - before_ns)
         self._next_stamp_ns = before_ns + STAMP_EVERY_NS
         try:
             if addr is None:
-                sock.sendmsg([data], TX_STAMP_REQUEST)
+                sock.sendmsg([data], TX_STAMP_REQUEST, MSG_DONTWAIT)
             else:
-                sock.sendmsg([data], TX_STAMP_REQUEST, 0, addr)
+                sock.sendmsg([data], TX_STAMP_REQUEST, MSG_DONTWAIT, addr)
         except OSError as exc:
             if exc.errno not in (errno.EINVAL, errno.EOPNOTSUPP):
                 raise

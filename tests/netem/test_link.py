@@ -61,7 +61,7 @@ class _RefusedOnce:
         self.refusals = refusals
         self.sent: list[bytes] = []
 
-    def send(self, data: bytes) -> int:
+    def send(self, data: bytes, flags: int = 0) -> int:
         if self.refusals:
             self.refusals -= 1
             raise ConnectionRefusedError(111, "Connection refused")
@@ -69,7 +69,7 @@ class _RefusedOnce:
         return len(data)
 
     def sendmsg(self, buffers: list[bytes], ancdata: object = (), flags: int = 0) -> int:
-        return self.send(b"".join(buffers))  # the send that asks for a transmit stamp
+        return self.send(b"".join(buffers), flags)  # the send that asks for a transmit stamp
 
     def recvmsg(self, *args: object) -> tuple:
         raise BlockingIOError  # no stamp: the send is timed by its call

@@ -297,8 +297,11 @@ def test_statistics_equal_what_the_receivers_counted():
 # -- NAT mappings -------------------------------------------------------------------------
 
 
-def test_each_client_gets_its_own_mapping_and_replies():
-    with Reflector() as upstream, ProxyProcess(upstream.port) as proxy:
+@pytest.mark.parametrize("read_mode", [(), ("--busy-poll-us", "2000")], ids=["blocking-read", "busy-poll"])
+def test_each_client_gets_its_own_mapping_and_replies(read_mode):
+    # By default the listen socket has a thread blocked in its read; busy-polling, one thread
+    # polls every socket (netem.proxy.BlockingReader, ReadThread).
+    with Reflector() as upstream, ProxyProcess(upstream.port, *read_mode) as proxy:
         a, b = client_socket(), client_socket()
         with contextlib.closing(a), contextlib.closing(b):
             for i in range(20):

@@ -14,6 +14,7 @@ from netem.send_path import (
     GIVE_UP_AFTER,
     LEAD_WINDOW,
     MAX_LEAD_NS,
+    MSG_DONTWAIT,
     STAMP_EVERY_NS,
     SendPath,
     enable_tx_stamps,
@@ -101,14 +102,15 @@ class _NoStamps:
         self.refuse_requests = refuse_requests
         self.sent: list[bytes] = []
 
-    def sendto(self, data: bytes, addr: object) -> int:
+    def sendto(self, data: bytes, flags: int, addr: object) -> int:
+        assert flags == MSG_DONTWAIT  # a send never blocks, whatever the socket's mode
         self.sent.append(data)
         return len(data)
 
     def sendmsg(self, buffers: list[bytes], ancdata: object, flags: int, addr: object) -> int:
         if self.refuse_requests:
             raise OSError(errno.EINVAL, "Invalid argument")
-        return self.sendto(b"".join(buffers), addr)
+        return self.sendto(b"".join(buffers), flags, addr)
 
     def recvmsg(self, *args: object) -> tuple:
         raise BlockingIOError
