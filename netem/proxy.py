@@ -961,30 +961,31 @@ class UdpProxy:
         kclock = self.kernel_clock
         kclock.refresh(read_ns)
         offset_ns = kclock.offset_ns
-        recv = rx.sock.recvmsg_into
         view = rx.view
-        buffers = [view]
         limit = self.config.max_datagram_bytes
-        for _ in range(READ_BATCH):
-            if first is not None:
-                nbytes, ancdata, flags, addr = first
-                first = None
-            else:
-                try:
-                    nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError as exc:
-                    # An ICMP error (port unreachable when the upstream is down) is reported on
-                    # the next read: not a datagram, just noted.
-                    self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
-                    continue
+        for nbytes, ancdata, flags, addr in self._received(rx, first):
             arrival_ns = rx.arrival_ns(ancdata, offset_ns, read_ns)
             if nbytes > limit or flags & MSG_TRUNC:
                 rx.link.count_drop("oversize")
                 self.events.warning("oversize", "more than %d bytes on the %s socket", limit, rx.link.name)
                 continue
             yield bytes(view[:nbytes]), addr, arrival_ns
+
+    def _received(self, rx: _RxSocket, first: Received | None) -> Iterator[Received]:
+        """`first` (already read into `rx`'s buffer, or None), then what `rx` holds: READ_BATCH at
+        most in all, each read into the buffer when the one before is done with."""
+        if first is not None:
+            yield first
+        recv, buffers = rx.sock.recvmsg_into, [rx.view]
+        for _ in range(READ_BATCH - (first is not None)):
+            try:
+                yield recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                # An ICMP error (port unreachable when the upstream is down) is reported on
+                # the next read: not a datagram, just noted.
+                self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
 
     def _offer_batch(self, link: Link, batch: list[Arrival]) -> None:
         try:
@@ -1004,9 +1005,7 @@ class UdpProxy:
         """
         mono = time.monotonic_ns  # clock_ns() without the call through it
         offset_ns = self.kernel_clock.offset_ns
-        recv = rx.sock.recvmsg_into
         view = rx.view
-        buffers = [view]
         limit = self.config.max_datagram_bytes
         mappings = self.mappings
         upstream = self._upstream_sockaddr
@@ -1014,18 +1013,7 @@ class UdpProxy:
         up = self.up
         results: list[tuple[int, int] | str] = []
         read_ns = 0
-        for _ in range(READ_BATCH):
-            if first is not None:
-                nbytes, ancdata, flags, addr = first
-                first = None
-            else:
-                try:
-                    nbytes, ancdata, flags, addr = recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError as exc:
-                    self.events.warning("icmp_error", "%s socket: %s", rx.link.name, exc)
-                    continue
+        for nbytes, ancdata, flags, addr in self._received(rx, first):
             read_ns = mono()
             mapping = mappings.get(addr)
             outcome: str | None = "unsent"
