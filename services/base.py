@@ -559,13 +559,16 @@ def serve_main(name: str, args: argparse.Namespace, config: Config, make) -> int
     async def serve() -> int:
         service = make(Codec(name, key, epoch), clock, logs)
         service.codec.clocks = service.node.peer_clocks  # staleness against the node's own estimates
-        await service.start()
         server = None
         if metrics_at is not None:
             from netem.metrics import MetricsServer
             from services.metrics import ServiceMetrics
 
+            # Before start: the robot's tick thread ticks from then on, and a tick the metrics
+            # did not see would leave the final exposition one short of the tick log.
             service.metrics = ServiceMetrics(service)
+        await service.start()
+        if metrics_at is not None:
             server = MetricsServer(metrics_at, service.metrics.render)
             await server.start()
         ready = service.ready_line() + ("" if server is None else f" metrics={server.bound_address}")
