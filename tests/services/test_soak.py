@@ -15,19 +15,28 @@ DURATION_S = 60
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 
-@pytest.fixture(scope="module")
-def report(tmp_path_factory):
-    config = resolve(None, [], duration_s=DURATION_S)
-    schedule = Schedule.load(str(ROOT / "deploy" / "soak-default.toml"), DURATION_S)
-    return soak(config, schedule, tmp_path_factory.mktemp("soak"))
-
-
 def _phases(report, kind):
     return [p for p in report["phases"] if p["fault"] and p["fault"]["kind"] == kind]
 
 
-def test_every_link_fault_is_recovered_from(report):
-    assert not report["unexpected_exits"]
+def test_the_default_soak_recovers_from_every_fault_and_loses_only_what_the_links_dropped(tmp_path):
+    # One test for the one soak run (not four sharing a module's): a rerun after a host stall
+    # then gets a fresh run instead of the failed one's report. Every check is made and the
+    # failures are reported together.
+    config = resolve(None, [], duration_s=DURATION_S)
+    schedule = Schedule.load(str(ROOT / "deploy" / "soak-default.toml"), DURATION_S)
+    report = soak(config, schedule, tmp_path / "soak")
+    failures = []
+    for check in (_link_faults_recovered, _losses_are_the_links_drops, _memory_flat, _restarts_recovered):
+        try:
+            check(report)
+        except AssertionError as exc:
+            failures.append(f"{check.__name__}: {exc}")
+    assert not failures, "\n".join(failures)
+
+
+def _link_faults_recovered(report):
+    assert not report["unexpected_exits"], report["unexpected_exits"]
     links = _phases(report, "link")
     assert {p["fault"]["netem"].split()[0] for p in links} == {"delay", "loss"}
     for p in links:
@@ -35,31 +44,31 @@ def test_every_link_fault_is_recovered_from(report):
         assert p["recovery_s"] < 3.0, p
     baseline = report["phases"][0]
     # At most one stop without a fault: a host stall of 200 ms (seen on this shared VM).
-    assert baseline["deviation_mm"]["p95"] < 40.0 and baseline["watchdog_stops"] <= 1
+    assert baseline["deviation_mm"]["p95"] < 40.0 and baseline["watchdog_stops"] <= 1, baseline
 
 
-def test_losses_are_what_the_links_dropped(report):
+def _losses_are_the_links_drops(report):
     by_name = {p["name"]: p for p in report["phases"]}
     burst = by_name["loss burst 30%"]["links"]["controller_robot"]
     # 30 % of the stream for 4 s, every drop the proxy's; nothing else lost on the link.
-    assert 0.15 * burst["sent"] < burst["proxy_dropped"] < 0.45 * burst["sent"]
-    assert burst["lost"] == burst["proxy_dropped"]
+    assert 0.15 * burst["sent"] < burst["proxy_dropped"] < 0.45 * burst["sent"], burst
+    assert burst["lost"] == burst["proxy_dropped"], burst
     partition = by_name["partition 2 s"]
     assert partition["watchdog_stops"] >= 1  # the robot stops by itself without commands
     assert (
         partition["links"]["controller_robot"]["lost"]
         >= partition["links"]["controller_robot"]["proxy_dropped"]
         > 0
-    )
-    assert by_name["baseline"]["links"]["controller_robot"]["lost"] == 0
+    ), partition["links"]
+    assert by_name["baseline"]["links"]["controller_robot"]["lost"] == 0, by_name["baseline"]["links"]
 
 
-def test_memory_stays_flat(report):
+def _memory_flat(report):
     assert set(report["memory_growth"]) >= {"robot", "controller", "camera"}
     for proc, g in report["memory_growth"].items():
         assert abs(g["growth_mb"]) < 5.0, (proc, g)
 
 
-def test_every_restart_is_recovered_from(report):
+def _restarts_recovered(report):
     for p in _phases(report, "kill"):
         assert p["recovered"], p
