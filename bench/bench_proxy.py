@@ -26,6 +26,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -124,11 +125,20 @@ def drain(sock: socket.socket, settle_s: float = 0.5) -> int:
     return n
 
 
-def blast(addr, rate_hz: float, duration_s: float, payloads: list[bytes] | None = None) -> tuple[int, float]:
-    """The project's sender: paced batches every 0.2 ms; returns (sent, rate achieved)."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    with contextlib.suppress(OSError):
-        sock.setsockopt(socket.SOL_SOCKET, SO_SNDBUFFORCE, 64 << 20)
+def blast(
+    addr,
+    rate_hz: float,
+    duration_s: float,
+    payloads: list[bytes] | None = None,
+    sock: socket.socket | None = None,
+) -> tuple[int, float]:
+    """The project's sender: paced batches every 0.2 ms, from `sock` (left open) or a socket of its
+    own; returns (sent, rate achieved)."""
+    own = sock is None
+    if sock is None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, SO_SNDBUFFORCE, 64 << 20)
     n = len(payloads) if payloads is not None else int(rate_hz * duration_s)
     payload = bytes(SIZE_BYTES)
     period_ns = 1e9 / rate_hz
@@ -143,7 +153,8 @@ def blast(addr, rate_hz: float, duration_s: float, payloads: list[bytes] | None 
             i += 1
         time.sleep(0.0002)
     elapsed_s = (time.monotonic_ns() - start_ns) / 1e9
-    sock.close()
+    if own:
+        sock.close()
     return sent, n / elapsed_s
 
 
@@ -200,6 +211,52 @@ def capture_trial(
     into = sum(1 for d in datagrams if d.dst_port == proxy.port and d.payload[:8] == tag)
     return {"captured": captured, "stats": stats, "into": into, "out": len(captured),
             "send_path": everything.get("send_path", {}).get("up")}  # fmt: skip
+
+
+def echo_trial(count: int = 2000, rate_hz: float = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """Delay (ms) as tcpdump sees it in each direction, empty profile, through an upstream that
+    sends every datagram straight back: (up, down); a request/reply pattern, where a second
+    reading thread would make each reply wait for that thread's wake-up (netem.proxy.ReadThread)."""
+    upstream = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    upstream.bind((LOCALHOST, 0))
+    up_port = upstream.getsockname()[1]
+    stop = threading.Event()
+
+    def echo() -> None:  # bounded: the trial's few seconds, or 60 s at most
+        deadline = time.monotonic() + 60
+        while not stop.is_set() and time.monotonic() < deadline:
+            if select.select([upstream], [], [], 0.05)[0]:
+                data, addr = upstream.recvfrom(65536)
+                upstream.sendto(data, addr)
+
+    echoer = threading.Thread(target=echo, daemon=True)
+    echoer.start()
+    client = sink_socket()  # the replies wait in its queue, unread
+    try:
+        with Proxy(up_port, "") as proxy:
+            blast((LOCALHOST, proxy.port), 1000, 0.01, sock=client)  # this client's mapping opens first
+            time.sleep(0.2)
+            tag = os.urandom(8)
+            payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+            cap = Capture([proxy.port, up_port])
+            with cap:
+                blast((LOCALHOST, proxy.port), rate_hz, 0, payloads, sock=client)
+                time.sleep(0.3)
+    finally:
+        stop.set()
+        echoer.join(2)
+        upstream.close()
+        client.close()
+    datagrams = [d for d in cap.datagrams() if d.payload[:8] == tag]
+    cap.close()
+    mapping_ports = {d.src_port for d in datagrams if d.dst_port == up_port}
+    client_ports = {d.src_port for d in datagrams if d.dst_port == proxy.port}
+    if len(mapping_ports) != 1 or len(client_ports) != 1:
+        return np.array([]), np.array([])
+    up = match_delays(datagrams, proxy.port, up_port)
+    down = match_delays(datagrams, mapping_ports.pop(), client_ports.pop())
+    return (np.array([up[p] for p in payloads if p in up]) / 1e6,
+            np.array([down[p] for p in payloads if p in down]) / 1e6)  # fmt: skip
 
 
 def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
@@ -325,6 +382,7 @@ def main() -> int:
             {
                 "relay": relay_trial(),
                 "send": send_path_trial(),
+                "echo": echo_trial(),
                 **{
                     label: capture_trial(profile, extra=extra)
                     for label, (profile, extra, _) in TRIALS.items()
@@ -385,6 +443,14 @@ def main() -> int:
               f"{fmt(s50)} | {fmt(s99)} | {s99 / max(f99, g99):.2f} | the kernel's send path: the "
               f"delay error of a release that starts its send when due; {len(send_path)} of "
               f"{ROUNDS * 2000} captured |")  # fmt: skip
+    if rounds:
+        for i, direction in enumerate(("up (to the upstream)", "down (its replies)")):
+            both = np.concatenate([r["echo"][i] for r in rounds])
+            e50, e99 = np.percentile(both, [50, 99]) if len(both) else (None, None)
+            print(f"| empty profile, an echoing upstream, {direction}, capture | {fmt(e50)} | {fmt(e99)} | "
+                  f"{fmt(None if e99 is None else e99 / max(f99, g99), 2)} | {len(both)} of "
+                  f"{ROUNDS * 2000} matched; one thread reads both directions, so a reply that "
+                  f"comes while it forwards the request finds it awake |")  # fmt: skip
     for label, c in captures.items():
         name, target = TRIAL_NAMES[label], TRIALS[label][2]
         cap = c["captured"]
@@ -440,7 +506,7 @@ def main() -> int:
     print("\nA `/stats` delay far above the profile's is datagrams queued in the proxy's socket "
           f"receive buffer ({SOCKET_BUFFER_BYTES >> 20} MiB asked, about a second of these rates) "
           "while it waited for a CPU: counted from the kernel's receive timestamp, as a receiver "
-          "sees it. The empty profile forwards from the listen socket's reading thread alone; with a delay, "
+          "sees it. The empty profile forwards from the proxy's read thread alone; with a delay, "
           "the release thread sends, so two threads share the work (and the host's CPUs).\n")  # fmt: skip
     if iperf:
         print(f"iperf3 3.x in UDP mode (`iperf3 -c 127.0.0.1 -p PORT -u -l 200 -b RATE×1600 -t 2 "

@@ -8,29 +8,28 @@ upstream sees one peer per client and its replies go back to that client.
 Mappings idle for `idle_timeout_s` (no datagram either way) are closed.
 
 Each direction is one link (`Link`): one LinkModel shared by every client, the
-way one netem qdisc is shared by every flow on an interface. Two threads read:
-the listen socket's own (`BlockingReader`), blocked in its read, so that a
-client's datagram wakes it straight out of it, and the read thread
-(`ReadThread`), which waits on every mapping's socket in one epoll (busy-polling,
-it polls the listen socket too, and is the only one). Each asks the model when
-each copy of a datagram leaves and hands the copies to the `ReleaseScheduler`
+way one netem qdisc is shared by every flow on an interface. A read thread
+(`ReadThread`) waits on every socket in one epoll, reads the datagrams, asks the
+model when each copy leaves, and hands the copies to the `ReleaseScheduler`
 thread, which sends them with the sockets' own `sendto` at the due time (see
-netem.scheduler for why not asyncio timers). The event loop serves the control
-API and closes idle mappings; what it changes that the reads use (profiles,
-mappings) it changes under the proxy's lock, which a reading thread holds for
-each wake-up's reads.
+netem.scheduler for why not asyncio timers). One thread reads both directions:
+a reply that comes while it is still at work on the request finds it awake,
+where a second thread would have to be woken (and wait for the interpreter's
+lock). The event loop serves the control API and closes idle mappings; what it
+changes that the reads use (profiles, mappings) it changes under the proxy's
+lock, which the read thread holds for each wake-up's reads.
 
 Reading: each socket has a read callback that drains it with `recvmsg_into`
 into one preallocated buffer, up to `READ_BATCH` datagrams per wake-up, so a
 burst costs one wake-up rather than one per datagram.
 A datagram's arrival time is the kernel's receive timestamp (`SO_TIMESTAMPNS`),
-not the moment the loop got round to reading it: time spent in the socket's
+not the moment the read thread got round to reading it: time spent in the socket's
 receive queue counts as delay the proxy added, as a receiver on the wire sees
 it. The kernel stamps CLOCK_REALTIME; `KernelClock` converts to the monotonic
 clock the model and the scheduler use. Datagrams the kernel dropped at a full
 receive queue are counted from the `SO_RXQ_OVFL` counter (and, at each
 `/stats`, from /proc/net/udp) under the drop reason `socket_overflow`. Where
-an option is missing, arrival falls back to the loop's read time and the
+an option is missing, arrival falls back to the thread's read time and the
 overflow count to what /proc shows; `/stats` says which (`rx_timestamps`).
 
 The empty profile with nothing queued (`_forward_listen`) sends each datagram
@@ -59,7 +58,6 @@ import asyncio
 import bisect
 import contextlib
 import dataclasses
-import errno
 import logging
 import os
 import select
@@ -211,15 +209,13 @@ def proc_socket_drops() -> dict[int, int]:
 
 
 class _RxSocket:
-    """A socket the proxy reads: the buffer its reader reads into, its inode and the kernel drop
-    counter last seen on it."""
+    """A socket the proxy reads: its inode and the kernel drop counter last seen on it."""
 
-    __slots__ = ("sock", "inode", "drops_seen", "link", "view")
+    __slots__ = ("sock", "inode", "drops_seen", "link")
 
-    def __init__(self, sock: socket.socket, link: Link, view: memoryview) -> None:
+    def __init__(self, sock: socket.socket, link: Link) -> None:
         self.sock = sock
         self.link = link
-        self.view = view  # shared by every socket one thread reads, one datagram at a time
         self.drops_seen = 0
         try:
             self.inode = os.fstat(sock.fileno()).st_ino
@@ -629,85 +625,21 @@ class Link:
                 copy.mapping.pending -= 1
 
 
-# One datagram as `recvmsg_into` gives it: its size, ancillary data, flags and sender.
-Received = tuple[int, list[tuple[int, int, bytes]], int, Any]
-
-
-class BlockingReader:
-    """One socket, read by a thread of its own blocked in `recvmsg_into` on it.
-
-    The listen socket's reader (the up direction), unless the proxy busy-polls: a datagram
-    then wakes this thread straight out of its read, which at 1 kpps here comes 20-25 µs
-    sooner than a wake-up through an epoll and its dispatch (netem/SEMANTICS.md). The
-    socket is put in blocking mode; every other call on it passes MSG_DONTWAIT. The
-    datagram read goes to `callback` under `lock`, which reads on without waiting.
-    `close` wakes the read by shutting the socket's receiving side.
-    """
-
-    def __init__(
-        self,
-        sock: socket.socket,
-        view: memoryview,
-        callback: Any,
-        lock: threading.RLock,
-        events: RateLimitedLog,
-    ) -> None:
-        self.sock = sock
-        self._view = view
-        self._callback = callback
-        self.lock = lock
-        self._events = events
-        self._running = True
-        sock.setblocking(True)
-        self._thread: threading.Thread | None = threading.Thread(
-            target=self._run, name="netem-listen", daemon=True
-        )
-        self._thread.start()
-
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Stop the thread (not holding `lock`, which a last datagram may wait for)."""
-        if self._thread is None:
-            return
-        self._running = False
-        # Wakes the blocked read (Linux does so on an unconnected UDP socket too, while it
-        # reports ENOTCONN); the socket still sends.
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RD)
-        self._thread.join(timeout_s)
-        self._thread = None
-
-    def _run(self) -> None:
-        recv, buffers, lock = self.sock.recvmsg_into, [self._view], self.lock
-        while self._running:
-            try:
-                first: Received = recv(buffers, ANCILLARY_BYTES)
-            except OSError as exc:
-                if not self._running or exc.errno == errno.EBADF:
-                    return
-                # An ICMP error about an earlier datagram comes as the next read's error.
-                self._events.warning("icmp_error", "listen socket: %s", exc)
-                continue
-            if not self._running:
-                return
-            try:
-                with lock:
-                    self._callback(first)
-            except Exception as exc:  # whatever went wrong, the thread reads on
-                self._events.warning("internal_error", "listen reader: %s: %s", type(exc).__name__, exc)
-
-
 class ReadThread:
     """The proxy's sockets, read by a thread of its own that waits on them in one epoll.
 
-    Not the event loop: a datagram that wakes the loop passes through the loop's own
-    epoll and its dispatch before its read, and uvloop (libuv) stops polling a socket for
-    good once it polls as an error, which a transmit stamp in its error queue makes it
-    (netem.send_path), so each socket had to be watched through a second epoll as well.
-    Measured through a capture at 1 kpps: from the wake-up to the read, 24 µs of the empty
-    profile's 70 that way, most of it gone this way (netem/SEMANTICS.md). This thread's wait
-    returns the sockets with datagrams, and each is read at once by its callback. One that
-    polls as an error alone has its error queue drained (a stamp no send picked up, which
-    would otherwise wake the thread again at once) and its pending error cleared.
+    Not the event loop: a datagram that wakes the loop passes through the loop's epoll, its
+    dispatch and a second epoll before its read (needed under uvloop, which stops polling a
+    socket for good once it polls as an error, as a transmit stamp in its error queue makes
+    it: netem.send_path), 9 µs more at the median than this thread's one wait (a capture
+    at 1 kpps). One thread for both directions: a reply that comes while it is still at work
+    on the request finds it awake. A second one, the listen socket's own blocked in its read,
+    was tried: 10-20 µs quicker one way, but an echoed reply then waited for that thread's
+    wake-up and for the interpreter's lock, 120 µs instead of 60 at the median. This
+    thread's wait returns the sockets with datagrams, and each is read at once by its
+    callback. One that polls as an error alone has its error queue drained (a stamp no send
+    picked up, which would otherwise wake the thread again at once) and its pending error
+    cleared.
 
     A wake-up's reads run under `lock`, which whatever changes what they use (a profile, the
     mappings) takes too. With `busy_poll_ns` the thread polls without waiting for that long
@@ -873,11 +805,8 @@ class UdpProxy:
         self.kernel_drop_counter = False  # ... and SO_RXQ_OVFL
         self._listen_sock: socket.socket | None = None
         self._listen_rx: _RxSocket | None = None
-        # One receive buffer per reading thread: datagrams are copied out of it at their size.
-        rx_bytes = min(config.max_datagram_bytes, MAX_UDP_PAYLOAD_BYTES) + 1
-        self._rx_view = memoryview(bytearray(rx_bytes))  # the read thread's
-        self._listen_view = memoryview(bytearray(rx_bytes))  # the listen socket's own reader's
-        self._listen_reader: BlockingReader | None = None
+        # The read thread's one receive buffer: datagrams are copied out of it at their size.
+        self._rx_view = memoryview(bytearray(min(config.max_datagram_bytes, MAX_UDP_PAYLOAD_BYTES) + 1))
         self._upstream_sockaddr: Sockaddr | None = None
         self._upstream_family: int = socket.AF_INET
         self._expiry_task: asyncio.Task[None] | None = None
@@ -920,14 +849,8 @@ class UdpProxy:
         self._watch = ReadThread(
             self._loop, self.events, self.lock, self._stray_stamps, self.config.busy_poll_ns
         )
-        if self.config.busy_poll_ns:  # the polling thread reads every socket: no wake-up to spare
-            self._listen_rx = _RxSocket(sock, self.up, self._rx_view)
-            self._watch.watch(sock, self._read_listen)
-        else:
-            self._listen_rx = _RxSocket(sock, self.up, self._listen_view)
-            self._listen_reader = BlockingReader(
-                sock, self._listen_view, self._read_listen, self.lock, self.events
-            )
+        self._listen_rx = _RxSocket(sock, self.up)
+        self._watch.watch(sock, self._read_listen)
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
 
     async def stop(self) -> None:
@@ -936,11 +859,8 @@ class UdpProxy:
             self._expiry_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._expiry_task
-        # First: no read may use a socket closed below.
-        if self._listen_reader is not None:
-            self._listen_reader.close()
         if self._watch is not None:
-            self._watch.close()
+            self._watch.close()  # first: no read may use a socket closed below
         self.scheduler.stop()
         with self.lock:
             for mapping in list(self.mappings.values()):
@@ -950,9 +870,8 @@ class UdpProxy:
 
     # -- reading --------------------------------------------------------------
 
-    def _drain(self, rx: _RxSocket, first: Received | None = None) -> Iterator[tuple[bytes, Sockaddr, int]]:
-        """Read up to READ_BATCH datagrams from `rx` (after `first`, already read into its buffer):
-        each with its sender and kernel arrival time.
+    def _drain(self, rx: _RxSocket) -> Iterator[tuple[bytes, Sockaddr, int]]:
+        """Read up to READ_BATCH datagrams from `rx`: each with its sender and kernel arrival time.
 
         A generator, so that a datagram that may leave at once does so before the next read
         (the last of which finds the socket empty: a system call and an exception).
@@ -961,9 +880,9 @@ class UdpProxy:
         kclock = self.kernel_clock
         kclock.refresh(read_ns)
         offset_ns = kclock.offset_ns
-        view = rx.view
+        view = self._rx_view
         limit = self.config.max_datagram_bytes
-        for nbytes, ancdata, flags, addr in self._received(rx, first):
+        for nbytes, ancdata, flags, addr in self._received(rx):
             arrival_ns = rx.arrival_ns(ancdata, offset_ns, read_ns)
             if nbytes > limit or flags & MSG_TRUNC:
                 rx.link.count_drop("oversize")
@@ -971,13 +890,11 @@ class UdpProxy:
                 continue
             yield bytes(view[:nbytes]), addr, arrival_ns
 
-    def _received(self, rx: _RxSocket, first: Received | None) -> Iterator[Received]:
-        """`first` (already read into `rx`'s buffer, or None), then what `rx` holds: READ_BATCH at
-        most in all, each read into the buffer when the one before is done with."""
-        if first is not None:
-            yield first
-        recv, buffers = rx.sock.recvmsg_into, [rx.view]
-        for _ in range(READ_BATCH - (first is not None)):
+    def _received(self, rx: _RxSocket) -> Iterator[tuple[int, list[tuple[int, int, bytes]], int, Any]]:
+        """What `rx` holds, READ_BATCH datagrams at most, as `recvmsg_into` gives them: each read
+        into the receive buffer when the one before is done with."""
+        recv, buffers = rx.sock.recvmsg_into, [self._rx_view]
+        for _ in range(READ_BATCH):
             try:
                 yield recv(buffers, ANCILLARY_BYTES, MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
@@ -994,9 +911,8 @@ class UdpProxy:
             link.count_drop("internal_error", len(batch))
             self.events.warning("internal_error", "%s batch: %s: %s", link.name, type(exc).__name__, exc)
 
-    def _forward_listen(self, rx: _RxSocket, first: Received | None = None) -> None:
-        """The empty profile with nothing queued: each datagram (`first`, already read, then the
-        ones `rx` holds) is sent on before anything else.
+    def _forward_listen(self, rx: _RxSocket) -> None:
+        """The empty profile with nothing queued: each datagram is sent on before anything else.
 
         The send comes straight after its read, from the receive buffer (no copy), with one
         clock read between them (the send time, which also bounds the kernel's arrival stamp);
@@ -1005,7 +921,7 @@ class UdpProxy:
         """
         mono = time.monotonic_ns  # clock_ns() without the call through it
         offset_ns = self.kernel_clock.offset_ns
-        view = rx.view
+        view = self._rx_view
         limit = self.config.max_datagram_bytes
         mappings = self.mappings
         upstream = self._upstream_sockaddr
@@ -1013,7 +929,7 @@ class UdpProxy:
         up = self.up
         results: list[tuple[int, int] | str] = []
         read_ns = 0
-        for nbytes, ancdata, flags, addr in self._received(rx, first):
+        for nbytes, ancdata, flags, addr in self._received(rx):
             read_ns = mono()
             mapping = mappings.get(addr)
             outcome: str | None = "unsent"
@@ -1054,14 +970,14 @@ class UdpProxy:
         if read_ns:
             self.kernel_clock.refresh(read_ns)  # after the sends: this wake-up used the last offset
 
-    def _read_listen(self, first: Received | None = None) -> None:
+    def _read_listen(self) -> None:
         assert self._listen_rx is not None  # registered by start()
         up = self.up
         if up.can_forward_now():
-            self._forward_listen(self._listen_rx, first)
+            self._forward_listen(self._listen_rx)
             return
         arrivals: list[Arrival] = []
-        for data, addr, arrival_ns in self._drain(self._listen_rx, first):
+        for data, addr, arrival_ns in self._drain(self._listen_rx):
             try:
                 mapping = self.mappings.get(addr)
                 if mapping is None:
@@ -1157,7 +1073,7 @@ class UdpProxy:
             self.events.warning("upstream_unreachable", "%s", exc)
             return None
         mapping = Mapping(addr, sock, now_ns)
-        mapping.rx = _RxSocket(sock, self.down, self._rx_view)
+        mapping.rx = _RxSocket(sock, self.down)
         self.mappings[addr] = mapping
         assert self._watch is not None  # set by start(), before any mapping opens
         self._watch.watch(sock, self._read_upstream, mapping, mapping.rx)

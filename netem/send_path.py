@@ -48,8 +48,8 @@ SOF_TIMESTAMPING_OPT_RX_FILTER = 1 << 17  # no stamp on received datagrams (Linu
 # Plain ints, not the socket module's MsgFlag members: an operator on an IntFlag runs the enum
 # module's Python code (0.6 µs warm here, several after a wake-up), on every datagram.
 MSG_ERRQUEUE = int(getattr(socket, "MSG_ERRQUEUE", 0x2000))
-# Every send is non-blocking whatever the socket's mode: the listen socket blocks for its reads
-# (netem.proxy.BlockingReader), and a full send buffer must drop a datagram, not stall a thread.
+# Every send is non-blocking whatever the socket's mode: a full send buffer must drop a datagram
+# (counted), never stall the thread that sends.
 MSG_DONTWAIT = int(getattr(socket, "MSG_DONTWAIT", 0x40))
 MSG_TRUNC = int(getattr(socket, "MSG_TRUNC", 0x20))  # a datagram longer than the buffer
 # The per-send request (a control message of sendmsg, Linux 4.17+).

@@ -52,7 +52,7 @@ def test_the_kernel_drop_counter_is_cumulative_and_counted_once():
             link_stats.append((reason, n))
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    rx = proxy._RxSocket(sock, _Link(), memoryview(bytearray(64)))  # type: ignore[arg-type]
+    rx = proxy._RxSocket(sock, _Link())  # type: ignore[arg-type]
     for total in (0, 3, 3, 10, 7):
         rx.saw_drops(total)
     sock.close()

@@ -299,8 +299,7 @@ def test_statistics_equal_what_the_receivers_counted():
 
 @pytest.mark.parametrize("read_mode", [(), ("--busy-poll-us", "2000")], ids=["blocking-read", "busy-poll"])
 def test_each_client_gets_its_own_mapping_and_replies(read_mode):
-    # By default the listen socket has a thread blocked in its read; busy-polling, one thread
-    # polls every socket (netem.proxy.BlockingReader, ReadThread).
+    # The read thread sleeping in its epoll between datagrams, and polling (netem.proxy.ReadThread).
     with Reflector() as upstream, ProxyProcess(upstream.port, *read_mode) as proxy:
         a, b = client_socket(), client_socket()
         with contextlib.closing(a), contextlib.closing(b):

@@ -1,5 +1,4 @@
-"""The proxy's readers: the read thread on its epoll (`netem.proxy.ReadThread`: error-queue stamps,
-its lock, busy polling) and the listen socket's own (`netem.proxy.BlockingReader`)."""
+"""The proxy's read thread (`netem.proxy.ReadThread`): its lock, error-queue stamps, busy polling."""
 
 from __future__ import annotations
 
@@ -11,8 +10,8 @@ import time
 
 import pytest
 
-from netem.proxy import BlockingReader, RateLimitedLog, ReadThread, log
-from netem.send_path import MSG_DONTWAIT, TX_STAMP_REQUEST, enable_tx_stamps
+from netem.proxy import RateLimitedLog, ReadThread, log
+from netem.send_path import TX_STAMP_REQUEST, enable_tx_stamps
 
 MS = 1_000_000
 
@@ -129,76 +128,3 @@ def test_close_stops_the_thread_and_unwatches(reader):
     watch.close()
     assert not thread.is_alive() and watch._watched == {}
     watch.close()  # again: nothing to do
-
-
-@pytest.fixture
-def blocking_reader():
-    """A blocking reader on a fresh socket (and a peer), closed afterwards."""
-    made: list[BlockingReader] = []
-    sockets: list[socket.socket] = []
-
-    def make(callback) -> tuple[BlockingReader, socket.socket, socket.socket, memoryview]:
-        sock, peer = _pair()
-        sockets.extend((sock, peer))
-        view = memoryview(bytearray(2048))
-        reader = BlockingReader(sock, view, callback, threading.RLock(), RateLimitedLog(log))
-        made.append(reader)
-        return reader, sock, peer, view
-
-    yield make
-    for reader in made:
-        reader.close()
-    for s in sockets:
-        s.close()
-
-
-def test_the_blocking_reader_hands_each_datagram_to_its_callback_on_its_thread_under_the_lock(
-    blocking_reader,
-):
-    got: list[tuple[bytes, str]] = []
-    view_of: list[memoryview] = []
-
-    def callback(first) -> None:
-        nbytes, _ancdata, _flags, _addr = first
-        got.append((bytes(view_of[0][:nbytes]), threading.current_thread().name))
-
-    reader, sock, peer, view = blocking_reader(callback)
-    view_of.append(view)
-    assert sock.getblocking()  # blocks for its reads; every send on it passes MSG_DONTWAIT
-    with reader.lock:
-        peer.sendto(b"held", sock.getsockname())
-        time.sleep(0.05)
-        assert got == []  # read, and waiting for the lock
-    assert _until(lambda: len(got) == 1)
-    peer.sendto(b"next", sock.getsockname())
-    assert _until(lambda: len(got) == 2)
-    assert got == [(b"held", "netem-listen"), (b"next", "netem-listen")]
-
-
-def test_closing_the_blocking_reader_wakes_its_read_and_ends_the_thread(blocking_reader):
-    reader, _sock, _peer, _view = blocking_reader(lambda first: None)
-    thread = reader._thread
-    assert thread is not None and thread.is_alive()
-    time.sleep(0.05)  # blocked in its read by now
-    began = time.monotonic()
-    reader.close()
-    assert not thread.is_alive()
-    assert time.monotonic() - began < 1.0  # woken, not left to its join's timeout
-    reader.close()  # again: nothing to do
-
-
-def test_an_error_on_the_blocking_read_is_counted_and_reading_goes_on(blocking_reader):
-    got: list[int] = []
-    reader, sock, peer, _view = blocking_reader(lambda first: got.append(first[0]))
-    closed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    closed.bind(("127.0.0.1", 0))
-    gone = closed.getsockname()
-    closed.close()
-    # A connected UDP socket is told of the port unreachable as its next read's error.
-    sock.connect(gone)
-    sock.send(b"to nobody", MSG_DONTWAIT)
-    assert _until(lambda: reader._events.counts["icmp_error"] == 1)
-    sock.connect(peer.getsockname())
-    peer.connect(sock.getsockname())
-    peer.send(b"abc")
-    assert _until(lambda: got == [3])
