@@ -12,7 +12,9 @@ times: before the system, concurrently with it (a separate process, for the
 whole run: it sees the same background load, the system's own processes and
 whatever else shares the cores, at the same moments), and after. The goal is
 judged against the concurrent floor, the fair one on a shared machine; before
-and after show how much the load moved.
+and after show how much the load moved. ROUNDS runs, each with its own
+concurrent floor, pooled: one 20 s run's ratio moved from 0.2 to 1.6 between
+minutes here, as the host's wake-ups came.
 
     python bench/bench_services.py [--keep DIR]
 """
@@ -38,10 +40,12 @@ from netem.scheduler import lower_timer_slack  # noqa: E402
 from services.robot import SWITCH_INTERVAL_S, DeadlineWait  # noqa: E402
 from services.run import System, realtime_summary  # noqa: E402
 from wiremote.config.resolution import resolve  # noqa: E402
+from wiremote.nodes import events as ev  # noqa: E402
 from wiremote.nodes.clock import ClockSpec  # noqa: E402
-from wiremote.runs.reader import read_table  # noqa: E402
+from wiremote.runs.reader import read_run, read_table  # noqa: E402
 
 DURATION_S = 20.0
+ROUNDS = 3  # system runs, each with its concurrent floor; ticks and floors pooled
 OVERRIDES = [
     "clocks.camera.offset_s=10.0",
     "clocks.controller.offset_s=-10.0",
@@ -97,6 +101,30 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def clock_sync(config, out: Path) -> dict[str, tuple[float, float, float, int]]:
+    """The controller's estimate of each peer's clock against the injected truth: (first sample's
+    error, median and max of the last 10 s, samples), ms."""
+    specs = {
+        n: ClockSpec(config[f"clocks.{n}.offset_s"], config[f"clocks.{n}.drift_ppm"])
+        for n in ("camera", "controller", "robot")
+    }
+    sync = {}
+    for peer in ("camera", "robot"):
+        rows = [
+            (int(r["t_ns"]), int(r["offset_ns"]))
+            for r in read_table(out / "controller.ClockSample.csv").dicts()
+            if r["peer"] == peer
+        ]
+        errors = []
+        for t_local, estimate in rows:
+            true = specs["controller"].true_ns(t_local)
+            errors.append((t_local, abs(estimate - (specs[peer].local_ns(true) - t_local)) * 1e-6))
+        t_end = errors[-1][0]
+        late = [e for t, e in errors if t >= t_end - 10_000_000_000]
+        sync[peer] = (errors[0][1], float(np.median(late)), max(late), len(rows))
+    return sync
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--floor", type=float, metavar="SECONDS", help=argparse.SUPPRESS)
@@ -108,59 +136,60 @@ def main() -> int:
     load_start = os.getloadavg()[0]
     floor_before = floor_ms(start_floor(FLOOR_S))
     config = resolve(overrides=OVERRIDES, duration_s=DURATION_S)
-    with tempfile.TemporaryDirectory() as tmp:
-        system = System(config, Path(args.keep) if args.keep else Path(tmp) / "run")
-        with system:
-            concurrent = start_floor(DURATION_S)
-            before = {n: cpu_s(p.pid) for n, p in system.procs.items()}
-            t0 = time.monotonic()
-            time.sleep(DURATION_S)
-            wall = time.monotonic() - t0
-            cpu = {n: (cpu_s(p.pid) - before[n]) / wall * 100 for n, p in system.procs.items()}
-            system.end_ns = time.monotonic_ns()
-            floor_during = floor_ms(concurrent)
-        summary = realtime_summary(config, system.out, system.go_ns, system.end_ns, wall)
-        specs = {
-            n: ClockSpec(config[f"clocks.{n}.offset_s"], config[f"clocks.{n}.drift_ppm"])
-            for n in ("camera", "controller", "robot")
-        }
-        sync = {}
-        for peer in ("camera", "robot"):
-            rows = [
-                (int(r["t_ns"]), int(r["offset_ns"]))
-                for r in read_table(system.out / "controller.ClockSample.csv").dicts()
-                if r["peer"] == peer
-            ]
-            errors = []
-            for t_local, estimate in rows:
-                true = specs["controller"].true_ns(t_local)
-                errors.append((t_local, abs(estimate - (specs[peer].local_ns(true) - t_local)) * 1e-6))
-            t_end = errors[-1][0]
-            late = [e for t, e in errors if t >= t_end - 10_000_000_000]
-            sync[peer] = (errors[0][1], float(np.median(late)), max(late), len(rows))
+    robot_rounds: list[np.ndarray] = []
+    floor_rounds: list[np.ndarray] = []
+    cpu_rounds: list[dict[str, float]] = []
+    for round_index in range(ROUNDS):
+        with tempfile.TemporaryDirectory() as tmp:
+            keep = Path(args.keep) / f"round{round_index}" if args.keep else None
+            system = System(config, keep or Path(tmp) / "run")
+            with system:
+                concurrent = start_floor(DURATION_S)
+                before = {n: cpu_s(p.pid) for n, p in system.procs.items()}
+                t0 = time.monotonic()
+                time.sleep(DURATION_S)
+                wall = time.monotonic() - t0
+                cpu_rounds.append(
+                    {n: (cpu_s(p.pid) - before[n]) / wall * 100 for n, p in system.procs.items()}
+                )
+                system.end_ns = time.monotonic_ns()
+                floor_rounds.append(floor_ms(concurrent))
+            summary = realtime_summary(config, system.out, system.go_ns, system.end_ns, wall)
+            # The ticks of the measured window, as the summary counts them (not start-up's, shutdown's).
+            run = read_run(system.out, config)
+            ticks = run.events("robot", ev.Tick)
+            inside = run.in_window("robot", [t.t_ns for t in ticks]).tolist()
+            robot_rounds.append(
+                np.array([t.lateness_ns for t, ok in zip(ticks, inside, strict=True) if ok]) / 1e6
+            )
+            sync = clock_sync(config, system.out)
     floor_after = floor_ms(start_floor(FLOOR_S))
     load_end = os.getloadavg()[0]
-    lat = summary["robot"]["tick_lateness_ms"]
+    robot = np.concatenate(robot_rounds)
+    floor_during = np.concatenate(floor_rounds)
+    cpu = {n: float(np.mean([c[n] for c in cpu_rounds])) for n in cpu_rounds[0]}
     dev = summary["deviation_mm"]
     ncpu = os.cpu_count()
     print("<!-- bench: bench_services -->")
     print("## Services\n")
     print(
-        f"`{COMMAND}` — the whole system (`wiremote run`: camera, controller, robot, two proxies) for "
-        f"{DURATION_S:g} s on {ncpu} cores,\narchitecture `{summary['architecture']}`, clock offsets "
+        f"`{COMMAND}` — the whole system (`wiremote run`: camera, controller, robot, two proxies), "
+        f"{ROUNDS} runs of {DURATION_S:g} s on {ncpu} cores, each with a floor of its own running "
+        f"concurrently, pooled,\narchitecture `{summary['architecture']}`, clock offsets "
         "±10 s and drifts ±100 ppm injected, wireless link `delay 5ms 3ms order fifo`; load average "
         f"{load_start:.2f} at the start, {load_end:.2f} at the end.\n"
     )
     during_p99 = float(np.percentile(floor_during, 99))
     print("| robot tick lateness (10 ms tick) | ticks | p50 | p99 | max | p99 ÷ concurrent floor's p99 |")
     print("|---|---|---|---|---|---|")
+    r50, r99 = np.percentile(robot, [50, 99])
     print(
-        f"| the robot, whole system running | {summary['robot']['ticks']} | {lat['p50']:.3f} ms | "
-        f"{lat['p99']:.3f} ms | {lat['max']:.3f} ms | {lat['p99'] / during_p99:.2f} |"
+        f"| the robot, whole system running | {len(robot)} | {r50:.3f} ms | "
+        f"{r99:.3f} ms | {robot.max():.3f} ms | {r99 / during_p99:.2f} |"
     )
     for name, floor in (
         ("floor, before the run", floor_before),
-        ("floor, concurrently with the run (the baseline)", floor_during),
+        ("floor, concurrently with the runs (the baseline)", floor_during),
         ("floor, after the run", floor_after),
     ):
         p99 = float(np.percentile(floor, 99))
@@ -168,10 +197,15 @@ def main() -> int:
             f"| {name} | {len(floor)} | {np.percentile(floor, 50):.3f} ms | {p99:.3f} ms "
             f"| {floor.max():.3f} ms | {p99 / during_p99:.2f} |"
         )
-    ratio = lat["p99"] / during_p99
+    ratio = r99 / during_p99
     verdict = "met" if ratio <= GOAL_RATIO else "not met"
+    per_round = ", ".join(
+        f"{np.percentile(r, 99) / np.percentile(f, 99):.2f}"
+        for r, f in zip(robot_rounds, floor_rounds, strict=True)
+    )
     print(
-        f"\nGoal: the robot's p99 ≤ {GOAL_RATIO:g} × the concurrent floor's p99: {verdict} ({ratio:.2f}×). "
+        f"\nGoal: the robot's p99 ≤ {GOAL_RATIO:g} × the concurrent floor's p99: {verdict} ({ratio:.2f}×; "
+        f"each run against its own floor: {per_round}). "
         "The floor is the robot's own wait (`services.robot.DeadlineWait`: sleep to shortly before the "
         "deadline, timer slack 1 µs, then spin; on a thread of its own, switch interval lowered) in a bare "
         "process doing nothing else: what this machine allows any process at that moment; the concurrent "
@@ -187,20 +221,20 @@ def main() -> int:
         "world's start. The rest is the wake-up itself, the same sleep and spin "
         "as the floor's (and, not measured apart, the GIL when the loop thread holds it at that moment).\n"
     )
-    print("| process | CPU (% of one core) |")
+    print("| process | CPU (% of one core, mean of the runs) |")
     print("|---|---|")
     for name, value in cpu.items():
         print(f"| {name} | {value:.1f} |")
     print(
-        "\n| clock sync (controller's estimate vs injected truth) | first sample | median, last 10 s "
-        "| max, last 10 s | samples |"
+        "\n| clock sync (controller's estimate vs injected truth), the last run | first sample "
+        "| median, last 10 s | max, last 10 s | samples |"
     )
     print("|---|---|---|---|---|")
     for peer, (first, med, worst, n) in sync.items():
         link = "133 ms wired" if peer == "camera" else "5 ms ± 3 ms wireless"
         print(f"| {peer} ({link}) | {first:.3f} ms | {med:.3f} ms | {worst:.3f} ms | {n} |")
     print(
-        f"\nDeviation in this run: mean {dev['mean']:.2f} mm, rms {dev['rms']:.2f} mm, "
+        f"\nDeviation in the last run: mean {dev['mean']:.2f} mm, rms {dev['rms']:.2f} mm, "
         f"max {dev['max']:.2f} mm; rejected datagrams {summary['rejected']}."
     )
     return 0
