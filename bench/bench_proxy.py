@@ -185,29 +185,42 @@ def throughput(profile: str, rates_hz=RATES_HZ, duration_s: float = 1.0) -> list
     return rows
 
 
+def tagged_payloads(count: int) -> tuple[bytes, list[bytes]]:
+    """`count` payloads of 64 bytes unique to this trial (its tag, then a sequence number): a
+    capture pairs each datagram's appearances by payload alone."""
+    tag = os.urandom(8)
+    return tag, [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+
+
+def delays_ms(delays_ns: dict[bytes, int], payloads: list[bytes]) -> np.ndarray:
+    """The matched delays (`match_delays`) of `payloads` in ms, in sending order; the unmatched left out."""
+    return np.array([delays_ns[p] for p in payloads if p in delays_ns]) / 1e6
+
+
 def capture_trial(
     profile: str, count: int = 2000, rate_hz: float = 1000, extra: tuple[str, ...] = ()
 ) -> dict:
     """Delay (ms) as tcpdump sees it and as `/stats` says, for `count` datagrams at `rate_hz`."""
     upstream = sink_socket()
     up_port = upstream.getsockname()[1]
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     with Proxy(up_port, profile, extra=extra) as proxy:
-        blast((LOCALHOST, proxy.port), 1000, 0.01)  # the mapping opens before the capture
+        # From the trial's own socket: its mapping opens before the capture.
+        blast((LOCALHOST, proxy.port), 1000, 0.01, sock=client)
         time.sleep(0.2)
         proxy.call("POST", "/reset")
-        tag = os.urandom(8)
-        payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+        tag, payloads = tagged_payloads(count)
         cap = Capture([proxy.port, up_port])
         with cap:
-            blast((LOCALHOST, proxy.port), rate_hz, 0, payloads)
+            blast((LOCALHOST, proxy.port), rate_hz, 0, payloads, sock=client)
             time.sleep(0.3)
         everything = proxy.call("GET", "/stats")
         stats = everything["up"]
     upstream.close()
+    client.close()
     datagrams = cap.datagrams()
     cap.close()
-    delays = match_delays(datagrams, proxy.port, up_port)
-    captured = np.array([delays[p] for p in payloads if p in delays]) / 1e6
+    captured = delays_ms(match_delays(datagrams, proxy.port, up_port), payloads)
     into = sum(1 for d in datagrams if d.dst_port == proxy.port and d.payload[:8] == tag)
     return {"captured": captured, "stats": stats, "into": into, "out": len(captured),
             "send_path": everything.get("send_path", {}).get("up")}  # fmt: skip
@@ -236,8 +249,7 @@ def echo_trial(count: int = 2000, rate_hz: float = 1000) -> tuple[np.ndarray, np
         with Proxy(up_port, "") as proxy:
             blast((LOCALHOST, proxy.port), 1000, 0.01, sock=client)  # this client's mapping opens first
             time.sleep(0.2)
-            tag = os.urandom(8)
-            payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+            tag, payloads = tagged_payloads(count)
             cap = Capture([proxy.port, up_port])
             with cap:
                 blast((LOCALHOST, proxy.port), rate_hz, 0, payloads, sock=client)
@@ -255,8 +267,7 @@ def echo_trial(count: int = 2000, rate_hz: float = 1000) -> tuple[np.ndarray, np
         return np.array([]), np.array([])
     up = match_delays(datagrams, proxy.port, up_port)
     down = match_delays(datagrams, mapping_ports.pop(), client_ports.pop())
-    return (np.array([up[p] for p in payloads if p in up]) / 1e6,
-            np.array([down[p] for p in payloads if p in down]) / 1e6)  # fmt: skip
+    return delays_ms(up, payloads), delays_ms(down, payloads)
 
 
 def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
@@ -264,8 +275,7 @@ def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
     upstream = sink_socket()
     up_port = upstream.getsockname()[1]
     with BareRelay(up_port) as relay:
-        tag = os.urandom(8)
-        payloads = [tag + i.to_bytes(8, "big") + bytes(48) for i in range(count)]
+        _, payloads = tagged_payloads(count)
         cap = Capture([relay.port, up_port])
         with cap:
             blast((LOCALHOST, relay.port), rate_hz, 0, payloads)
@@ -273,7 +283,7 @@ def relay_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:
     upstream.close()
     delays = match_delays(cap.datagrams(), relay.port, up_port)
     cap.close()
-    return np.array([delays[p] for p in payloads if p in delays]) / 1e6
+    return delays_ms(delays, payloads)
 
 
 def send_path_trial(count: int = 2000, rate_hz: float = 1000) -> np.ndarray:

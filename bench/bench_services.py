@@ -154,7 +154,10 @@ def main() -> int:
                 )
                 system.end_ns = time.monotonic_ns()
                 floor_rounds.append(floor_ms(concurrent))
-            summary = realtime_summary(config, system.out, system.go_ns, system.end_ns, wall)
+            # (run.mcap only for a run that is kept: nothing here reads it)
+            summary = realtime_summary(
+                config, system.out, system.go_ns, system.end_ns, wall, mcap=keep is not None
+            )
             # The ticks of the measured window, as the summary counts them (not start-up's, shutdown's).
             run = read_run(system.out, config)
             ticks = run.events("robot", ev.Tick)
@@ -162,7 +165,8 @@ def main() -> int:
             robot_rounds.append(
                 np.array([t.lateness_ns for t, ok in zip(ticks, inside, strict=True) if ok]) / 1e6
             )
-            sync = clock_sync(config, system.out)
+            if round_index == ROUNDS - 1:  # the table shows the last run's
+                sync = clock_sync(config, system.out)
     floor_after = floor_ms(start_floor(FLOOR_S))
     load_end = os.getloadavg()[0]
     robot = np.concatenate(robot_rounds)
