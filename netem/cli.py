@@ -67,7 +67,10 @@ TOKEN" (401 otherwise), and is required for a non-loopback --control:
   prometheus-client installed; the token applies to it too); and a
   Toxiproxy-compatible API (/version, /proxies, /proxies/NAME/toxics, /populate;
   see netem/TOXIPROXY.md). With --control and neither --listen nor --upstream,
-  the proxy starts with no link and hosts any number created through /proxies.
+  the proxy starts with no link and hosts up to 64 created through /proxies.
+  The API is for programs: a browser's request (Origin, Sec-Fetch-Site, a
+  "Mozilla/" User-Agent) or one to another Host gets 403, a body declared other
+  than application/json 415 (unless it carries the token); netem/SEMANTICS.md.
 SIGINT/SIGTERM stop the proxy and print a statistics summary on stderr.
 """
 

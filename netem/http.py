@@ -18,6 +18,8 @@ __all__ = [
     "MAX_HEADER_BYTES",
     "MAX_JSON_DEPTH",
     "MAX_REQUEST_LINE_BYTES",
+    "BODY_TIMEOUT_S",
+    "HEADER_TIMEOUT_S",
     "REQUEST_TIMEOUT_S",
     "HttpError",
     "HttpServer",
@@ -31,7 +33,11 @@ MAX_REQUEST_LINE_BYTES = 2048
 MAX_HEADERS = 32
 MAX_BODY_BYTES = 65536
 MAX_JSON_DEPTH = 16  # {"netem": "..."} needs 1
-REQUEST_TIMEOUT_S = 5.0
+# A client that has connected sends its head at once: one that takes longer holds a connection
+# slot for nothing (`netem.control` closes the oldest such one when its slots are full).
+HEADER_TIMEOUT_S = 5.0
+BODY_TIMEOUT_S = 5.0  # for at most MAX_BODY_BYTES, once the head is in
+REQUEST_TIMEOUT_S = HEADER_TIMEOUT_S + BODY_TIMEOUT_S
 JSON = "application/json"
 
 _REASONS = {
@@ -40,6 +46,7 @@ _REASONS = {
     204: "No Content",
     400: "Bad Request",
     401: "Unauthorized",
+    403: "Forbidden",
     404: "Not Found",
     405: "Method Not Allowed",
     409: "Conflict",
@@ -47,6 +54,7 @@ _REASONS = {
     411: "Length Required",
     413: "Content Too Large",
     414: "URI Too Long",
+    415: "Unsupported Media Type",
     431: "Request Header Fields Too Large",
     500: "Internal Server Error",
     501: "Not Implemented",
@@ -84,9 +92,13 @@ def json_depth(text: str) -> int:
 
 
 async def read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:
-    """One HTTP/1.1 request: (method, path, lower-cased headers, body), every part bounded in size."""
+    """One HTTP/1.1 request: (method, path, lower-cased headers, body), every part bounded in size
+    and in time (HEADER_TIMEOUT_S for the head, then BODY_TIMEOUT_S for the body: 408 beyond)."""
     try:
-        head = await reader.readuntil(b"\r\n\r\n")
+        async with asyncio.timeout(HEADER_TIMEOUT_S):
+            head = await reader.readuntil(b"\r\n\r\n")
+    except TimeoutError:
+        raise HttpError(408, f"request head not complete within {HEADER_TIMEOUT_S:g} s") from None
     except asyncio.LimitOverrunError:
         raise HttpError(413, "request head too large") from None
     except asyncio.IncompleteReadError:
@@ -121,7 +133,10 @@ async def read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str
     if length > MAX_BODY_BYTES:
         raise HttpError(413, f"body over {MAX_BODY_BYTES} bytes")
     try:
-        body = await reader.readexactly(length)
+        async with asyncio.timeout(BODY_TIMEOUT_S):
+            body = await reader.readexactly(length)
+    except TimeoutError:
+        raise HttpError(408, f"request body not complete within {BODY_TIMEOUT_S:g} s") from None
     except asyncio.IncompleteReadError:
         raise HttpError(400, "body shorter than Content-Length") from None
     return method.upper(), target, headers, body

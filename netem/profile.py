@@ -72,6 +72,12 @@ class ProfileError(ValueError):
         self.message = message
 
 
+class ProfileFileError(ProfileError):
+    """A file the profile names (`token`) that cannot be used: missing, unreadable, not a
+    bounded regular file, or not a delay series. The message says which (the control API
+    shows less: `netem.control`)."""
+
+
 @dataclass(frozen=True)
 class GilbertElliott:
     """netem's `loss gemodel p r 1-h 1-k`, in percent: p good->bad, r bad->good,
@@ -311,7 +317,7 @@ def _check_file(token: str, path: str, interval_ms: float | None = None) -> None
     try:
         load_delay_series(path, interval_ms)
     except TraceError as err:
-        raise ProfileError(token, str(err)) from None
+        raise ProfileFileError(token, str(err)) from None
 
 
 def parse_profile(text: str, base_dir: str | None = None) -> Profile:

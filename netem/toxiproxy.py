@@ -17,9 +17,11 @@ Every method runs on the event loop thread.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import math
+import re
 import socket
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,8 +40,16 @@ REFUSED = {  # Toxiproxy's other toxics: each acts on a TCP byte stream or conne
     "limit_data": "closing a connection after some bytes",
     "noop": "nothing",
 }
-MAX_PROXIES = 256  # each one is a socket and a release thread
+# Each running proxy costs a socket and two threads (its read thread and its release thread):
+# 64 is 129 threads in all, where 256 were 513.
+MAX_PROXIES = 64
 MAX_TOXICS = 16  # per proxy
+# What a name may hold: what a URL path segment carries as is, so every name created can be
+# addressed (a space, '?', '#' or '/' could not); '.' and '..' are refused, as a client's URL
+# normalisation removes them.
+NAME_PATTERN = r"[A-Za-z0-9._-]{1,64}"
+_NAME = re.compile(NAME_PATTERN)
+MAX_ATTRIBUTE = 3_600_000  # ms, KB/s or percent: an hour of latency is the longest there is
 
 
 class ApiError(Exception):
@@ -133,9 +143,10 @@ def _num(x: float) -> str:
 class ToxiproxyApi:
     """The proxies of one control server, by name, and the Toxiproxy routes over them."""
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, max_proxies: int = MAX_PROXIES):
         self.proxies: dict[str, HostedProxy] = {}
         self.seed = seed
+        self.max_proxies = max_proxies
 
     def running(self) -> dict[str, UdpProxy]:
         """The started proxies by name (what /metrics reports)."""
@@ -226,15 +237,17 @@ class ToxiproxyApi:
 
     async def create(self, spec: dict[str, Any]) -> HostedProxy:
         """POST /proxies: a new proxy, started unless `enabled` is false; 409 if the name is taken."""
-        name = _string(spec, "name", required=True)
+        name = _name(spec, "proxy")
         upstream = _string(spec, "upstream", required=True)
         listen = _address(_string(spec, "listen") or "127.0.0.1:0", "listen")
         _address(upstream, "upstream")
         enabled = _bool(spec, "enabled", True)
         if name in self.proxies:
             raise ApiError(409, "proxy already exists")
-        if len(self.proxies) >= MAX_PROXIES:
-            raise ApiError(400, f"at most {MAX_PROXIES} proxies")
+        if len(self.proxies) >= self.max_proxies:
+            raise ApiError(
+                400, f"at most {self.max_proxies} proxies on this server (each running one has two threads)"
+            )
         empty = parse_profile("")
         hosted = HostedProxy(name, listen, upstream, enabled, {"up": empty, "down": empty}, self.seed)
         if enabled:
@@ -243,17 +256,21 @@ class ToxiproxyApi:
         return hosted
 
     async def update(self, hosted: HostedProxy, spec: dict[str, Any]) -> None:
-        """POST/PATCH /proxies/{name}: new listen, upstream or enabled; restarts the proxy if need be."""
+        """POST/PATCH /proxies/{name}: new listen, upstream or enabled; restarts the proxy if need be.
+
+        All or nothing: when the new link cannot start (its address in use, its upstream not
+        resolved), the old one goes on as it was, and the answer is a 400."""
         listen = _address(_string(spec, "listen") or str(hosted.listen), "listen")
         upstream = _string(spec, "upstream") or hosted.upstream
         _address(upstream, "upstream")
         enabled = _bool(spec, "enabled", hosted.enabled)
         moved = listen != hosted.listen or upstream != hosted.upstream
-        if hosted.proxy is not None and (moved or not enabled):
+        if not enabled:
             await self._stop(hosted)
-        hosted.listen, hosted.upstream, hosted.enabled = listen, upstream, enabled
-        if enabled and hosted.proxy is None:
-            await self._start(hosted)
+        elif moved or hosted.proxy is None:
+            await self._replace(hosted, listen, upstream)
+        hosted.listen = hosted.proxy.listen_address if hosted.proxy is not None else listen
+        hosted.upstream, hosted.enabled = upstream, enabled
 
     async def delete(self, hosted: HostedProxy) -> None:
         """DELETE /proxies/{name}: stop it and forget it."""
@@ -291,10 +308,14 @@ class ToxiproxyApi:
                 self._apply(hosted)
 
     async def _start(self, hosted: HostedProxy) -> None:
-        upstream = Address.parse(hosted.upstream)
+        hosted.proxy = await self._launch(hosted, hosted.listen, hosted.upstream)
+        hosted.listen = hosted.proxy.listen_address  # a restart takes the same port
+
+    async def _launch(self, hosted: HostedProxy, listen: Address, upstream: str) -> UdpProxy:
+        """A started UdpProxy for `hosted` at these addresses (`hosted` unchanged); ApiError if not."""
         config = ProxyConfig(
-            listen=hosted.listen,
-            upstream=upstream,
+            listen=listen,
+            upstream=Address.parse(upstream),
             up_profile=hosted.profile("up"),
             down_profile=hosted.profile("down"),
             seed=hosted.seed,
@@ -306,8 +327,36 @@ class ToxiproxyApi:
             with contextlib.suppress(Exception):  # a half-started proxy: close what it opened
                 await proxy.stop()
             raise ApiError(400, f"cannot start proxy {hosted.name!r}: {exc}") from None
-        hosted.proxy = proxy
-        hosted.listen = proxy.listen_address  # a restart takes the same port
+        return proxy
+
+    async def _replace(self, hosted: HostedProxy, listen: Address, upstream: str) -> None:
+        """Run `hosted` at new addresses, or leave it as it was and raise ApiError."""
+        upstream_address = Address.parse(upstream)
+        try:  # before anything stops: an upstream that does not resolve is the likeliest failure
+            await asyncio.get_running_loop().getaddrinfo(
+                upstream_address.host, upstream_address.port, type=socket.SOCK_DGRAM
+            )
+        except (OSError, socket.gaierror) as exc:
+            raise ApiError(400, f"cannot start proxy {hosted.name!r}: {exc}") from None
+        old = hosted.proxy
+        if old is None or listen.port == 0 or listen.port != hosted.listen.port:
+            new = await self._launch(hosted, listen, upstream)  # the old one runs on meanwhile
+            if old is not None:
+                await old.stop()
+            hosted.proxy = new
+            return
+        # The new socket takes the old one's port: the old must let go of it first, and takes it
+        # back if the new one cannot start (a new UdpProxy: its statistics start again).
+        await self._stop(hosted)
+        try:
+            hosted.proxy = await self._launch(hosted, listen, upstream)
+        except ApiError:
+            try:
+                await self._start(hosted)
+            except ApiError as exc:
+                hosted.enabled = False  # what GET then shows, truly
+                raise ApiError(400, f"{exc}; the proxy is now disabled") from None
+            raise
 
     async def _stop(self, hosted: HostedProxy) -> None:
         if hosted.proxy is not None:
@@ -319,10 +368,11 @@ class ToxiproxyApi:
     def add_toxic(self, hosted: HostedProxy, spec: dict[str, Any]) -> Toxic:
         """POST /proxies/{name}/toxics: 409 if the name is taken, 400 if it has no UDP meaning."""
         kind = _string(spec, "type", required=True)
+        _attributes(kind, {}, {})  # the type is known (and so is the default name, a safe one)
         stream = _string(spec, "stream") or "downstream"
         if stream not in STREAMS:
             raise ApiError(400, "stream was invalid, can be either upstream or downstream")
-        name = _string(spec, "name") or f"{kind}_{stream}"
+        name = _name(spec, "toxic") if spec.get("name") not in (None, "") else f"{kind}_{stream}"
         if name in hosted.toxics:
             raise ApiError(409, "toxic already exists")
         if len(hosted.toxics) >= MAX_TOXICS:
@@ -426,19 +476,26 @@ def _attributes(kind: str, given: Any, current: dict[str, Any]) -> dict[str, Any
     for key, value in given.items():
         if key not in out:
             raise ApiError(400, f"{kind}: unknown attribute {key!r}; it has {', '.join(sorted(out))}")
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ApiError(400, f"{kind}: attribute {key!r} is a number")
-        if value < 0 or value > 3_600_000:
-            raise ApiError(400, f"{kind}: attribute {key!r} must be in [0, 3600000]")
-        out[key] = value
+        out[key] = _number(value, f"{kind}: attribute {key!r}", 0, MAX_ATTRIBUTE)
     return out
 
 
+def _number(value: Any, what: str, low: float, high: float) -> float | int:
+    """`value` if it is a finite JSON number in [low, high]; else the one 400 for every way it is not."""
+    # An int is compared as it is, never converted first: float(10**400) raises OverflowError.
+    valid = (
+        not isinstance(value, bool)
+        and isinstance(value, int | float)
+        and (isinstance(value, int) or math.isfinite(value))
+        and low <= value <= high
+    )
+    if not valid:
+        raise ApiError(400, f"{what} must be a finite number in [{_num(low)}, {_num(high)}]")
+    return int(value) if isinstance(value, int) else value
+
+
 def _toxicity(spec: dict[str, Any], default: float) -> float:
-    value = spec.get("toxicity", default)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
-        raise ApiError(400, "toxicity is a number in [0, 1]")
-    return float(value)
+    return float(_number(spec.get("toxicity", default), "toxicity", 0, 1))
 
 
 def _json(body: bytes) -> Any:
@@ -470,8 +527,16 @@ def _string(spec: dict[str, Any], key: str, required: bool = False) -> str:
         return ""
     if not isinstance(value, str) or len(value) > 256:
         raise ApiError(400, f"bad request body: {key} is a string of at most 256 characters")
-    if key == "name" and "/" in value:
-        raise ApiError(400, "bad request body: a name has no '/'")
+    return value
+
+
+def _name(spec: dict[str, Any], what: str) -> str:
+    """The `name` of a new proxy or toxic: NAME_PATTERN, so that a URL can address it."""
+    value = spec.get("name")
+    if value is None or value == "":
+        raise ApiError(400, "missing required field: name")
+    if not isinstance(value, str) or not _NAME.fullmatch(value) or value in (".", ".."):
+        raise ApiError(400, f"bad request body: a {what} name is 1 to 64 of [A-Za-z0-9._-], not '.' or '..'")
     return value
 
 

@@ -14,8 +14,9 @@ Formats, detected from the content:
   Negative delays (imperfect clock sync) are kept here; the link model clips
   every delay at 0, as netem sends a packet with a delay in the past at once.
 
-Loading reads a file, so results are cached by path, size and mtime; the rest of
-`netem` stays free of I/O. Every file `netem` reads goes through
+Loading reads a file, so results are cached by path (the last `CACHED_FILES` files, each
+read again when its size or mtime changes); the rest of `netem` stays free of I/O.
+Every file `netem` reads goes through
 `read_bounded_bytes`: regular files only (a FIFO would block the proxy's event
 loop, `/dev/zero` would never end), checked with `os.stat` before opening and
 opened with O_NONBLOCK, at most `MAX_INPUT_BYTES`, not empty; a failure is one
@@ -28,6 +29,8 @@ import json
 import os
 import re
 import stat
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,8 +139,13 @@ _PING_STAMP = re.compile(r"^\[([0-9.]+)\]")
 _PING_SEQ = re.compile(r"icmp_seq=(\d+)")
 _SPLIT = re.compile(r"[,;\s]+")
 
-# By (absolute path, size, mtime, interval): a file changed on disk is read again.
-_CACHE: dict[tuple[str, int, int, float | None], DelaySeries] = {}
+# By (absolute path, interval), the version read (size, mtime) beside it: a file changed on disk
+# is read again and replaces its old series, so rewriting one file does not pile up its versions.
+# The least recently used beyond CACHED_FILES is dropped (a series can be over 100 MB; a model
+# using it keeps its own reference).
+CACHED_FILES = 8
+_CACHE: OrderedDict[tuple[str, float | None], tuple[int, int, DelaySeries]] = OrderedDict()
+_CACHE_LOCK = threading.Lock()  # loads run on the event loop and on the control API's worker
 
 
 def load_delay_series(path: str, interval_ms: float | None = None) -> DelaySeries:
@@ -146,17 +154,24 @@ def load_delay_series(path: str, interval_ms: float | None = None) -> DelaySerie
         st = os.stat(path)
     except (OSError, ValueError) as err:
         raise TraceError(f"cannot read {path}: {getattr(err, 'strerror', None) or err}") from None
-    key = (os.path.abspath(path), st.st_size, st.st_mtime_ns, interval_ms)
-    series = _CACHE.get(key)
-    if series is None:
-        text = read_bounded_text(path)
-        try:
-            series = parse_delay_series(text, interval_ms=interval_ms, source=path)
-        except TraceError:
-            raise
-        except (ValueError, ArithmeticError, RecursionError, TypeError, MemoryError) as err:
-            raise TraceError(f"{path}: not a delay series ({type(err).__name__})") from None
-        _CACHE[key] = series
+    key = (os.path.abspath(path), interval_ms)
+    with _CACHE_LOCK:
+        cached = _CACHE.get(key)
+        if cached is not None and cached[:2] == (st.st_size, st.st_mtime_ns):
+            _CACHE.move_to_end(key)
+            return cached[2]
+    text = read_bounded_text(path)
+    try:
+        series = parse_delay_series(text, interval_ms=interval_ms, source=path)
+    except TraceError:
+        raise
+    except (ValueError, ArithmeticError, RecursionError, TypeError, MemoryError) as err:
+        raise TraceError(f"{path}: not a delay series ({type(err).__name__})") from None
+    with _CACHE_LOCK:
+        _CACHE[key] = (st.st_size, st.st_mtime_ns, series)
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > CACHED_FILES:
+            _CACHE.popitem(last=False)
     return series
 
 

@@ -2,11 +2,13 @@
 
 A FIFO would block the proxy's event loop, /dev/zero would grow it without end, a
 directory or an empty or binary file is refused: one line naming the file, from
-the profile parser, the command line and `PUT /profile` alike.
+the profile parser, the command line and `PUT /profile` alike (whose line does not say
+why, as it would tell a client what is on the server's disk).
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import subprocess
@@ -64,12 +66,18 @@ def test_a_bad_file_in_a_profile_is_one_line_naming_it(bad_files, name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_a_bad_file_in_put_profile_is_a_400(bad_files, name):
+def test_a_bad_file_in_put_profile_is_a_400_that_does_not_say_why(bad_files, name, caplog):
+    """The API's answer is the same for every reason (it does not tell whether a path exists on
+    the server); the server's log says which."""
     path, words = bad_files[name]
     server = ControlServer(UdpProxy(ProxyConfig(Address("127.0.0.1", 0), Address("127.0.0.1", 9))), None)
     with pytest.raises(HttpError) as caught:
-        server.handle("PUT", "/profile/up", json.dumps({"netem": f"trace {path}"}).encode())
-    assert caught.value.status == 400 and words in str(caught.value)
+        asyncio.run(server.handle("PUT", "/profile/up", json.dumps({"netem": f"trace {path}"}).encode()))
+    assert caught.value.status == 400 and path in str(caught.value)
+    assert str(caught.value).replace(path, "FILE") == (
+        "cannot use 'FILE' (missing, unreadable, not a regular file, over 64 MiB, or not a delay series)"
+    )
+    assert words in caplog.text
     assert server.proxy.profiles() == {"up": "", "down": ""}
 
 
