@@ -19,6 +19,8 @@ import msgpack
 
 VERSION, MAC_BYTES, MAX_DATAGRAM_BYTES, WINDOW = 1, 32, 1400, 64
 LIFESPAN_NS = {"wheel_command": 500_000_000, "sync_request": 2_000_000_000}
+LEAD_NS = {"wheel_command": 500_000_000, "sync_request": 1_000_000_000}  # how far sent_ns may lead (§4)
+EPOCH_SILENCE_NS = 500_000_000  # another epoch only once the current one has been silent this long
 PAYLOAD_LEN = {"wheel_command": 2, "sync_request": 0}  # the only streams a controller sends a cut-5 robot
 REASONS = ("malformed", "auth", "replay", "stale")
 
@@ -44,7 +46,10 @@ class Robot:
         if len(self.pose) != 3 or not all(map(math.isfinite, self.pose)):
             raise ValueError(f"--start {args.start}: expected X,Y,THETA (finite numbers)")
         self.wheels, self.command, self.applied, self.echoes = (0.0, 0.0), None, [], []
-        self.streams = {}  # stream -> (epoch, highest seq, the window's accepted seqs, newest sent_ns)
+        # Per stream of the controller's current epoch: (highest seq, the window's accepted seqs,
+        # newest sent_ns, largest sent_ns − now, now at the latest, the window's floor: §4).
+        self.streams = {}
+        self.peer_epoch, self.peer_seen = None, None  # the controller's epoch, when last accepted
         self.seq = {"status": 0, "sync_reply": 0, "truth": 0}
         self.controller = None  # where the latest authentic datagram came from
         names = ("commands_received", "sync_replies_sent", "statuses_sent", "watchdog_stops")
@@ -56,8 +61,9 @@ class Robot:
         body = msgpack.packb([VERSION, "robot", stream, self.epoch, seq, sent_ns, payload], use_bin_type=True)
         return body + hmac.digest(self.key, body, "sha256")
 
-    def check(self, data):
-        """(stream, seq, sent_ns, payload) of an acceptable datagram, or the reason it is refused."""
+    def check(self, data, now):
+        """(stream, seq, sent_ns, payload) of a datagram acceptable at `now` (our monotonic clock,
+        ns), or the reason it is refused."""
         if not MAC_BYTES < len(data) <= MAX_DATAGRAM_BYTES:
             return "malformed"
         body, tag = data[:-MAC_BYTES], data[-MAC_BYTES:]
@@ -80,24 +86,45 @@ class Robot:
             and all(type(v) in (int, float) and math.isfinite(v) and abs(v) <= 1e12 for v in payload)
         ):
             return "malformed"
-        known, highest, window, newest = self.streams.get(stream, (-1, -1, set(), -math.inf))
-        if epoch < known:
+        switching = self.peer_epoch is not None and epoch != self.peer_epoch
+        if switching and (epoch < self.peer_epoch or now - self.peer_seen < EPOCH_SILENCE_NS):
+            return "replay"  # a lower epoch, or another while the current one is live
+        streams = {} if switching else self.streams  # a new process: the checks run on a fresh state
+        highest, window, newest, lead_ref, last_now, floor = streams.get(
+            stream, (-1, set(), None, None, 0, None)
+        )
+        anew = False
+        if seq <= highest - WINDOW:  # older than the window: a replay unless sent after all accepted
+            if newest is None or sent_ns <= newest:
+                return "replay"
+            anew = True  # the window's top was a jump: it starts anew here
+        elif seq in window or (floor is not None and sent_ns <= floor):  # a duplicate, or before the window
             return "replay"
-        if epoch > known:  # a new process (or a first datagram): the checks run against a fresh state
-            highest, window, newest = -1, set(), -math.inf
-        if seq <= highest - WINDOW or seq in window:  # older than the window, or a duplicate
-            return "replay"
-        if sent_ns < newest - LIFESPAN_NS[stream]:
+        if newest is not None and sent_ns < newest - LIFESPAN_NS[stream]:
             return "stale"
+        lead = sent_ns - now
+        if lead_ref is not None and lead > lead_ref + LEAD_NS[stream] + (now - last_now) // 2:
+            return "stale"  # ahead of the controller's clock as its least delayed datagram shows it
+        if anew:
+            highest, window, floor = seq, set(), newest
         highest = max(highest, seq)  # §4's bitmap, kept as the set of the seqs whose bit is set:
         window = {s for s in window | {seq} if s > highest - WINDOW}
-        self.streams[stream] = (epoch, highest, window, max(newest, sent_ns))
+        newest = sent_ns if newest is None else max(newest, sent_ns)
+        streams[stream] = (
+            highest,
+            window,
+            newest,
+            lead if lead_ref is None else max(lead, lead_ref),
+            now,
+            floor,
+        )
+        self.streams, self.peer_epoch, self.peer_seen = streams, epoch, now
         return stream, seq, sent_ns, payload
 
     def on_datagram(self, data, source, sock):
         """Verify, then apply a command or answer a clock-sync request at once."""
         now = time.monotonic_ns()
-        checked = self.check(data)
+        checked = self.check(data, now)
         if isinstance(checked, str):
             self.counts["rejected"][checked] += 1
             return
@@ -108,9 +135,10 @@ class Robot:
             self.counts["sync_replies_sent"] += 1
             return
         self.counts["commands_received"] += 1
-        epoch = self.streams[stream][0]  # a restarted controller starts its seqs again from 0
-        if self.command is None or seq > self.command[0] or epoch != self.command[3]:  # never an older one
-            self.command = (seq, float(payload[0]), float(payload[1]), epoch, now)
+        epoch = self.peer_epoch  # a restarted controller starts its seqs again from 0
+        # Never an older one: the order the controller sent them in (its seq may jump, §4).
+        if self.command is None or sent_ns > self.command[5] or epoch != self.command[3]:
+            self.command = (seq, float(payload[0]), float(payload[1]), epoch, now, sent_ns)
             if len(self.echoes) < 16:  # a status's arrays stay small
                 self.echoes.append((seq, now))
 

@@ -67,7 +67,7 @@ def test_minimal_robot_checks_agree_with_the_vectors():
     key = bytes.fromhex(vectors["key_hex"])
     args = module.argparse.Namespace(start="0,0,0")
     for v in vectors["valid"]:
-        checked = module.Robot(key, args).check(bytes.fromhex(v["datagram_hex"]))
+        checked = module.Robot(key, args).check(bytes.fromhex(v["datagram_hex"]), v["sent_ns"])
         if v["receiver"] == "robot" and v["stream"] in ("wheel_command", "sync_request"):
             assert checked == (v["stream"], v["seq"], v["sent_ns"], list(v["fields"].values())), v["name"]
         else:
@@ -78,8 +78,8 @@ def test_minimal_robot_checks_agree_with_the_vectors():
     for v in to_robot:
         robot = module.Robot(key, args)
         for data in v.get("after_hex", ()):
-            assert not isinstance(robot.check(bytes.fromhex(data)), str)
-        refused[v["name"]] = robot.check(bytes.fromhex(v["datagram_hex"]))
+            assert not isinstance(robot.check(bytes.fromhex(data), v["now_ns"]), str)
+        refused[v["name"]] = robot.check(bytes.fromhex(v["datagram_hex"]), v["now_ns"])
     assert refused == {v["name"]: v["reason"] for v in to_robot if "receiver_clock" not in v} | {
         "stale_age": ("wheel_command", 12, 2_050_000_000, [250.5, 271.0])
     }

@@ -150,6 +150,16 @@ def rejected_vectors() -> list[dict]:
              datagram=p.Codec("controller", KEY, EPOCH["controller"] - 1).encode(
                  WheelCommand(500, 2_060_000_000, 250.5, 271.0)),
              description="a higher seq under a lower epoch than the one accepted on the stream"),
+        dict(name="replay_epoch_while_live", expect="replay", after=[command],
+             datagram=p.Codec("controller", KEY, EPOCH["controller"] + 1).encode(
+                 WheelCommand(0, 2_060_000_000, 250.5, 271.0)),
+             description="a higher epoch while the sender's current one is live (accepted under it "
+                         f"less than {p.EPOCH_SILENCE_NS // 1_000_000} ms before)"),
+        dict(name="stale_ahead_of_the_stream", expect="stale", after=[command],
+             datagram=ctl.encode(WheelCommand(13, 2_050_000_000 + lifespan_ns + 1, 250.5, 271.0)),
+             description="sent_ns leads the receiver's estimate of the sender's clock (the largest "
+                         "sent_ns − now accepted on the stream) by more than the stream's bound "
+                         "(its lifespan, 500 ms)"),
         dict(name="replay_outside_window", expect="replay",
              after=[ctl.encode(WheelCommand(1_000, 12_000_000_000, 1.0, 1.0))],
              datagram=ctl.encode(WheelCommand(1_000 - p.WINDOW, 11_400_000_000, 1.0, 1.0)),

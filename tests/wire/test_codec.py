@@ -117,9 +117,10 @@ def test_window_is_per_sender_and_stream_and_a_new_epoch_resets_it():
     rx.decode(camera.encode(SyncRequest(0, 0)), 0)  # another sender, same seq
     rx.decode(robot.encode(RobotStatus(0, 0, (), (), ())), 0)  # another stream, same seq
     restarted = p.Codec("robot", KEY, epoch=6)
-    rx.decode(restarted.encode(SyncRequest(0, 0)), 0)  # new epoch: seq 0 again is fine
+    later = p.EPOCH_SILENCE_NS  # the old process silent that long: it is over
+    rx.decode(restarted.encode(SyncRequest(0, later)), later)  # new epoch: seq 0 again is fine
     with pytest.raises(p.ProtocolError) as e:
-        rx.decode(robot.encode(SyncRequest(1, 0)), 0)  # the old epoch is gone
+        rx.decode(robot.encode(SyncRequest(1, later)), later)  # the old epoch is gone
     assert e.value.reason == "replay"
 
 
@@ -143,6 +144,87 @@ def test_stale_against_newest_and_against_the_peer_clock():
     rx2.decode(tx.encode(SyncRequest(3, now - 10_000_000_000)), now)
     # A rejected datagram does not enter the window: the same seq, fresh, is accepted.
     rx2.decode(tx.encode(_wheel(2, sent_ns=now)), now)
+
+
+MS = 1_000_000
+SILENCE = p.EPOCH_SILENCE_NS
+
+
+def _refused(rx, data, now_ns):
+    with pytest.raises(p.ProtocolError) as e:
+        rx.decode(data, now_ns)
+    return e.value.reason, e.value.detail
+
+
+def test_another_epoch_is_taken_only_once_the_current_one_is_silent():
+    """One datagram under the highest epoch there is, from a key holder, while the real process
+    sends: refused, and the real process is never displaced (before: locked out for good)."""
+    rx = p.Codec("robot", KEY)
+    real, bogus = p.Codec("controller", KEY, epoch=1_000), p.Codec("controller", KEY, epoch=p.INT64_MAX)
+    for seq in range(100):  # every 10 ms
+        now = seq * 10 * MS
+        if seq == 50:
+            reason, detail = _refused(rx, bogus.encode(_wheel(0, sent_ns=now)), now)
+            assert reason == "replay" and "is live" in detail
+        rx.decode(real.encode(_wheel(seq, sent_ns=now)), now)
+    assert rx.restarted == [] and rx.rejected["replay"] == 1
+    # Once the real one is silent that long, another epoch is a restarted process.
+    rx.decode(bogus.encode(_wheel(0, sent_ns=990 * MS + SILENCE)), 990 * MS + SILENCE)
+    assert rx.restarted == ["controller"]
+
+
+def test_a_process_displaced_while_silent_takes_its_place_back_and_its_replays_stay_refused():
+    """An outage longer than the silence lets a key holder's epoch in; once that one is silent,
+    the real process's next datagram takes its place back, under its old window."""
+    rx = p.Codec("robot", KEY)
+    real, bogus = p.Codec("controller", KEY, epoch=1_000), p.Codec("controller", KEY, epoch=p.INT64_MAX)
+    captured = [real.encode(_wheel(seq, sent_ns=seq * 10 * MS)) for seq in range(10)]
+    for seq, data in enumerate(captured):
+        rx.decode(data, seq * 10 * MS)
+    rx.decode(bogus.encode(_wheel(0, sent_ns=2_000 * MS)), 2_000 * MS)  # after 1.9 s of outage
+    back = 2_000 * MS + SILENCE
+    assert _refused(rx, real.encode(_wheel(10, sent_ns=back - MS)), back - MS)[0] == "replay"
+    rx.decode(real.encode(_wheel(11, sent_ns=back)), back)
+    assert rx.restarted == ["controller", "controller"]
+    # The old window came back with it: the real process's captured datagrams are still refused.
+    assert _refused(rx, captured[9], back + MS)[0] == "replay"
+    # A third epoch (neither current nor the previous, lower): refused.
+    lower = p.Codec("controller", KEY, epoch=999)
+    assert _refused(rx, lower.encode(_wheel(0, sent_ns=back + SILENCE)), back + SILENCE)[0] == "replay"
+
+
+def test_a_seq_jump_starts_the_window_anew_for_a_later_datagram_only():
+    """A key holder's seq far ahead (the time plausible) is taken; the real datagrams after it,
+    older than the window but sent later than anything accepted, are not replays: the window
+    starts anew at them. A captured one, sent before the newest, still is."""
+    tx, rx = p.Codec("controller", KEY), p.Codec("robot", KEY)
+    captured = tx.encode(_wheel(5, sent_ns=50 * MS))
+    rx.decode(captured, 50 * MS)
+    rx.decode(tx.encode(_wheel(1_005, sent_ns=55 * MS)), 55 * MS)
+    for seq in range(6, 30):
+        rx.decode(tx.encode(_wheel(seq, sent_ns=seq * 10 * MS)), seq * 10 * MS)
+    assert _refused(rx, captured, 300 * MS)[0] == "replay"
+    assert _refused(rx, tx.encode(_wheel(29, sent_ns=290 * MS)), 300 * MS)[0] == "replay"  # a duplicate
+    assert rx.rejected["replay"] == 2 and rx.accepted == 26
+
+
+def test_a_time_far_ahead_is_refused_and_one_taken_before_the_clock_was_known_is_forgotten():
+    tx = p.Codec("controller", KEY)
+    clock = PeerClock()
+    rx = p.Codec("robot", KEY, clocks={"controller": clock})
+    now = 10_000 * MS
+    # Before the clock is known, only the stream's own lead reference judges (the first sets it).
+    rx.decode(tx.encode(_wheel(1, sent_ns=now)), now)
+    assert _refused(rx, tx.encode(_wheel(2, sent_ns=1 << 62)), now + MS)[0] == "stale"
+    # Within the lead bound: taken, the newest time now 400 ms ahead of the real ones.
+    rx.decode(tx.encode(_wheel(3, sent_ns=now + 400 * MS)), now + 2 * MS)
+    clock.add_sample(0, 0, 0, 0)  # synchronised: peer = ours
+    assert _refused(rx, tx.encode(_wheel(4, sent_ns=now + 3 * MS + 501 * MS)), now + 3 * MS)[0] == "stale"
+    rx.decode(tx.encode(_wheel(5, sent_ns=now + 4 * MS)), now + 4 * MS)  # within the lifespan of the newest
+    # A newest beyond belief by the clock (here: set by a test, as a key holder could before the
+    # sync) is forgotten rather than make every real datagram stale.
+    rx._streams[("controller", "wheel_command")].newest_sent_ns = 1 << 62
+    rx.decode(tx.encode(_wheel(6, sent_ns=now + 5 * MS)), now + 5 * MS)
 
 
 def test_limits_oversize_short_bad_values():
@@ -232,7 +314,8 @@ def test_a_newer_epoch_marks_the_peer_restarted():
     old, new = p.Codec("controller", KEY, epoch=1), p.Codec("controller", KEY, epoch=2)
     rx.decode(old.encode(WheelCommand(7, 0, 1.0, 1.0)), 0)
     assert rx.restarted == []
-    rx.decode(new.encode(WheelCommand(0, 0, 1.0, 1.0)), 0)  # seq 0 again, accepted
+    later = p.EPOCH_SILENCE_NS
+    rx.decode(new.encode(WheelCommand(0, later, 1.0, 1.0)), later)  # seq 0 again, accepted
     assert rx.restarted == ["controller"]
 
 

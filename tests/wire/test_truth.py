@@ -61,8 +61,9 @@ def test_lead_bound_refuses_a_future_timestamp_and_follows_the_least_delayed_arr
 def test_a_restarted_robot_may_start_its_truth_anywhere():
     camera = p.Codec("camera", KEY, 9)
     camera.decode(p.Codec("robot", KEY, 7).encode(truth(0, 10**12)), 0)
-    # A new epoch: a fresh state, no reference yet (a restarted host may run another clock).
-    camera.decode(p.Codec("robot", KEY, 8).encode(truth(0, 10)), 0)
+    # A new epoch, once the old one is silent: a fresh state, no reference yet (a restarted
+    # host may run another clock).
+    camera.decode(p.Codec("robot", KEY, 8).encode(truth(0, 10)), p.EPOCH_SILENCE_NS)
     assert camera.accepted == 2
 
 
@@ -88,3 +89,18 @@ def test_a_reference_from_a_delayed_first_arrival_repairs_itself():
         camera.decode(robot.encode(truth(seq, seq * 10 * MS)), seq * 10 * MS)
     with pytest.raises(p.ProtocolError):
         camera.decode(robot.encode(truth(80, 800 * MS + 2 * p.LEAD_NS["truth"])), 800 * MS)
+
+
+def test_a_truth_datagram_under_another_epoch_cannot_displace_the_live_robot():
+    """One truth datagram under the highest epoch, from a key holder, while the robot sends
+    every tick: refused, and the robot's own go on being accepted (before: all refused)."""
+    robot, bogus = p.Codec("robot", KEY, 7), p.Codec("robot", KEY, p.INT64_MAX)
+    camera = p.Codec("camera", KEY, 9)
+    for seq in range(60):
+        now = seq * 10 * MS
+        if seq == 20:
+            with pytest.raises(p.ProtocolError) as caught:
+                camera.decode(bogus.encode(truth(0, now)), now)
+            assert caught.value.reason == "replay"
+        camera.decode(robot.encode(truth(seq, now)), now)
+    assert camera.accepted == 60 and camera.rejected["replay"] == 1

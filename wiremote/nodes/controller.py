@@ -85,7 +85,7 @@ class ControllerNode(Node):
         self._pending: deque[tuple[int, int, float, float]] = deque()
         self._sent_ns: dict[int, int] = {}
         self._latest: tuple[int, int, Pose] | None = None  # (obs_seq, capture in our clock, pose)
-        self._newest_obs_seq = -1
+        self._newest_obs_sent_ns: int | None = None  # the camera's clock: the order it sent them in
         self._learn_queue: deque[tuple[int, Pose]] = deque()
         self._stream_due_ns: int | None = None
         self.echo_status = echo_status
@@ -123,10 +123,10 @@ class ControllerNode(Node):
         clock = self.peer_clocks["camera"]
         if not clock.synced:
             return  # capture time cannot be placed in our clock yet
-        if obs.seq <= self._newest_obs_seq:
+        if self._newest_obs_sent_ns is not None and obs.sent_ns <= self._newest_obs_sent_ns:
             self._reject(now_ns, "outdated", f"observation {obs.seq}")
             return
-        self._newest_obs_seq = obs.seq
+        self._newest_obs_sent_ns = obs.sent_ns
         capture_ns = clock.to_local(obs.capture_ns)
         pose = Pose(obs.x_mm, obs.y_mm, obs.theta_rad)
         if self.row.controller_runs("estimate"):
@@ -195,7 +195,7 @@ class ControllerNode(Node):
         """As Node's, and the peer's stream ordering starts again."""
         super().peer_restarted(peer, now_ns)
         if peer == "camera":
-            self._newest_obs_seq = -1
+            self._newest_obs_sent_ns = None
         elif peer == "robot":
             self._last_applied_robot_ns = -1
 

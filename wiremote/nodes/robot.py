@@ -123,7 +123,9 @@ class RobotNode(Node):
         # The newest stage message. Its class is the row's: what it carries is read by the
         # row's parts (casts to the part's Protocol, which the class check makes true).
         self._latest: StageMessage | None = None
-        self._newest_stage_seq = -1
+        # In the controller's clock: the order its messages were sent in (a seq may jump, see
+        # PROTOCOL.md §4; a time too far ahead the codec refuses).
+        self._newest_stage_sent_ns: int | None = None
         self._latest_fresh = False  # not yet acted on
         self._last_input_ns: int | None = None
         self.control_state = "no_input"  # one of CONTROL_STATES
@@ -161,7 +163,7 @@ class RobotNode(Node):
         if type(message) is not self.stage_type or peer != "controller":
             self._reject(now_ns, "unexpected", f"{type(message).__name__} from {peer}")
             return
-        if message.seq <= self._newest_stage_seq:
+        if self._newest_stage_sent_ns is not None and message.sent_ns <= self._newest_stage_sent_ns:
             # An older message never overrides a newer one.
             self._reject(now_ns, "outdated", f"stage {message.seq}")
             return
@@ -179,7 +181,7 @@ class RobotNode(Node):
         if self._takes_slip:
             self.pipeline.model.load(left, right)
         self._latest, self._latest_fresh = message, True
-        self._newest_stage_seq = message.seq
+        self._newest_stage_sent_ns = message.sent_ns
         self._last_input_ns = now_ns
         self._echo(message.seq, now_ns)
 
@@ -193,7 +195,7 @@ class RobotNode(Node):
         pose = Pose(obs.x_mm, obs.y_mm, obs.theta_rad)
         if self._estimate is not None and capture_ns <= self._estimate[0]:
             # The same observation again (the stream repeats it until a new one comes).
-            self._latest, self._newest_stage_seq = message, message.seq
+            self._latest, self._newest_stage_sent_ns = message, message.sent_ns
             self._echo(message.seq, now_ns)
             return False
         if self.row.robot_runs("estimate"):
@@ -230,7 +232,7 @@ class RobotNode(Node):
         """As Node's, and the controller's stream ordering starts again."""
         super().peer_restarted(peer, now_ns)
         if peer == "controller":
-            self._newest_stage_seq = -1
+            self._newest_stage_sent_ns = None
 
     def handle_timer(self, now_ns: int) -> None:
         """Send due sync requests; tick if due (steps k+1..5, the watchdog, the status)."""

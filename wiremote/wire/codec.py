@@ -16,15 +16,20 @@ A datagram is
   fields in the dataclass's declaration order (AppliedCommand as 4-element arrays).
 - `epoch` identifies one run of the sending process (the shell passes its start
   time): a restarted sender begins with seq 0 under a higher epoch, which resets
-  the receiver's window; a lower epoch is a replay.
+  the receiver's window. A sender's epoch changes only once its current one has
+  been silent EPOCH_SILENCE_NS, so a datagram under another epoch (however high)
+  cannot displace a process that is still sending; the epoch before is kept, so a
+  process displaced during an outage takes its place back.
 
 Decoding checks, in this order, and raises `ProtocolError` with one `reason`:
 
 1. size ≤ MAX_DATAGRAM_BYTES, before anything is parsed ("malformed");
 2. the MAC, in constant time, before the body is unpacked ("auth");
 3. msgpack structure, types, finite floats, ranges, lengths ("malformed");
-4. a 64-entry sliding window per (sender, stream), as in RFC 4303 §3.4.3 and
-   DTLS (RFC 6347 §4.1.2.6): a seq seen before or older than the window ("replay");
+4. the sender's epoch (above), and a 64-entry sliding window per (sender, stream),
+   as in RFC 4303 §3.4.3 and DTLS (RFC 6347 §4.1.2.6): a seq seen before or older
+   than the window ("replay"), unless it was sent after everything accepted (a seq
+   jump ahead, not a replay: the window starts anew there);
 5. age ("stale"): outside its stream's time window (LIFESPAN_NS, LEAD_NS). Checks,
    both in the receiver's clock where possible:
    - against the newest message accepted on the same (sender, stream): a
@@ -32,14 +37,14 @@ Decoding checks, in this order, and raises `ProtocolError` with one `reason`:
      estimate (both times are the sender's), so it works from the first datagram;
    - where the receiver has a synchronised estimate of the sender's clock
      (`clocks`, a PeerClock per sender, typically the node's own), its age on
-     arrival, now − to_local(sent_ns), must not exceed the lifespan. Clock-sync
+     arrival, now − to_local(sent_ns), must be within ±lifespan. Clock-sync
      streams skip this one: a wrong estimate must not block its own repair; so
      does `truth`, stamped with the robot host's monotonic clock, not its node's;
-   - on a stream with a lead bound (LEAD_NS: `truth`), a message must not lead the
-     receiver's estimate of the sender's clock by more than the bound: the estimate
-     is the largest sent_ns − now over the stream's accepted messages (the least
-     delayed arrival), so a timestamp far in the future cannot pin the newest and
-     make every later real one stale. The bound widens by half the time since
+   - on every stream, a message must not lead the receiver's estimate of the
+     sender's clock by more than the stream's bound (LEAD_NS): the estimate is
+     the largest sent_ns − now over the stream's accepted messages (the least
+     delayed arrival), so a timestamp far in the future cannot become the newest
+     and make every later real one stale. The bound widens by half the time since
      the stream's latest acceptance: a reference set by a delayed first arrival (a
      backlog at start) repairs itself, a far-future timestamp never passes.
 
@@ -201,21 +206,33 @@ def carried_to(receiver: str) -> dict[str, frozenset[str]]:
     return {sender: streams for (sender, to), streams in CARRIED.items() if to == receiver}
 
 
-# How far a message may lead the receiver's estimate of the sender's clock (ns). The truth
-# channel is one loopback or LAN hop sent every robot tick: 100 ms is far beyond its jitter.
-LEAD_NS: Final = {"truth": 100_000_000}
-# The bound widens by 1/LEAD_GROWTH_DIVISOR of the time since the stream last accepted a message,
-# so a reference set by a delayed first arrival (a socket's backlog at start) repairs itself
-# within about twice its error. While real messages flow (every robot tick) the widening stays
-# a few ms; a timestamp far in the future stays refused.
-LEAD_GROWTH_DIVISOR: Final = 2
-
 # How long a message stays useful (ns). Stage messages and status are superseded
 # every tick; a sync exchange stays valid for a couple of seconds.
 LIFESPAN_NS: Final = {name: 500_000_000 for name in STREAMS} | {
     "sync_request": 2_000_000_000,
     "sync_reply": 2_000_000_000,
 }
+# How far a message may lead the receiver's estimate of the sender's clock (ns), the largest
+# sent_ns − now accepted on the stream: a time far ahead, once the newest, would make every
+# real message after it stale. Every stream has one, so that it holds before the clock is
+# synchronised and on the streams that are not judged by that estimate. At most the lifespan:
+# a message that leads by the bound leaves the real ones sent after it fresh. The truth channel
+# is one loopback or LAN hop sent every robot tick: 100 ms is far beyond its jitter; a sync
+# exchange lives 2 s.
+LEAD_NS: Final = LIFESPAN_NS | {
+    "truth": 100_000_000,
+    "sync_request": 1_000_000_000,
+    "sync_reply": 1_000_000_000,
+}
+# The bound widens by 1/LEAD_GROWTH_DIVISOR of the time since the stream last accepted a message,
+# so a reference set by a delayed first arrival (a socket's backlog at start) repairs itself
+# within about twice its error. While real messages flow the widening stays a few ms; a
+# timestamp far in the future stays refused.
+LEAD_GROWTH_DIVISOR: Final = 2
+# A sender's epoch changes (a restarted process, §4 of PROTOCOL.md) only once its current one
+# has been silent this long (ns): a process that is still sending cannot be displaced by a
+# datagram under another epoch, however high. A restart takes longer than this.
+EPOCH_SILENCE_NS: Final = 500_000_000
 
 
 class ProtocolError(ValueError):
@@ -432,6 +449,14 @@ class ReplayWindow:
         offset = self.highest - seq
         return offset < WINDOW and not (self.bitmap >> offset) & 1
 
+    def behind(self, seq: int) -> bool:
+        """True if seq is older than the window (not merely seen before)."""
+        return self.highest - seq >= WINDOW
+
+    def restart(self, seq: int) -> None:
+        """The window anew at seq: its top was implausible (see Codec._accept)."""
+        self.highest, self.bitmap = seq, 1
+
     def accept(self, seq: int) -> None:
         """Mark seq accepted, sliding the window forward if it is the newest."""
         if seq > self.highest:
@@ -443,14 +468,39 @@ class ReplayWindow:
 
 
 class _StreamState:
-    __slots__ = ("epoch", "window", "newest_sent_ns", "lead_ref_ns", "accepted_now_ns")
+    __slots__ = (
+        "epoch",
+        "window",
+        "newest_sent_ns",
+        "lead_ref_ns",
+        "accepted_now_ns",
+        "window_floor_sent_ns",
+    )
 
     def __init__(self, epoch: int) -> None:
         self.epoch = epoch
         self.window = ReplayWindow()
+        # When the window started anew: the newest time then. Anything sent no later belongs to
+        # the window before, whose memory is gone: a replay.
+        self.window_floor_sent_ns: int | None = None
         self.newest_sent_ns: int | None = None
         self.lead_ref_ns: int | None = None  # max(sent_ns − now) over accepted messages
         self.accepted_now_ns: int | None = None  # the receiver's time at the latest acceptance
+
+
+class _PeerEpochs:
+    """A sender's current epoch (its stream states are Codec._streams), when the receiver last
+    accepted a datagram under it, and the one before with its stream states kept: a process
+    displaced while silent (a link outage) by a datagram under another epoch takes its place
+    back once that one falls silent, and its window still refuses its own replays."""
+
+    __slots__ = ("epoch", "accepted_now_ns", "previous_epoch", "previous_streams")
+
+    def __init__(self, epoch: int, now_ns: int) -> None:
+        self.epoch = epoch
+        self.accepted_now_ns = now_ns
+        self.previous_epoch: int | None = None
+        self.previous_streams: dict[str, _StreamState] = {}
 
 
 class PeerClockView(Protocol):
@@ -487,13 +537,14 @@ class Codec:
         self.epoch = epoch
         self.clocks: Mapping[str, PeerClockView] = clocks if clocks is not None else {}
         self.lifespan_ns = dict(LIFESPAN_NS) | dict(lifespan_ns or {})
+        self.lead_ns = {stream: min(LEAD_NS[stream], life) for stream, life in self.lifespan_ns.items()}
         block = (hashlib.sha256(key).digest() if len(key) > _SHA256_BLOCK else key).ljust(
             _SHA256_BLOCK, b"\0"
         )
         self._inner = hashlib.sha256(bytes(b ^ 0x36 for b in block))
         self._outer = hashlib.sha256(bytes(b ^ 0x5C for b in block))
-        self._streams: dict[tuple[str, str], _StreamState] = {}
-        self._peer_epochs: dict[str, int] = {}
+        self._streams: dict[tuple[str, str], _StreamState] = {}  # under each sender's current epoch
+        self._peers: dict[str, _PeerEpochs] = {}
         # Peers seen under a newer epoch (a restarted process): the shell tells its node,
         # whose ordering by seq and clock estimate belong to the old process.
         self.restarted: list[str] = []
@@ -573,44 +624,85 @@ class Codec:
                     raise _malformed(f"{sender}/{stream}: not carried to {self.name}")
             elif stream not in streams:
                 raise _malformed(f"{sender}/{stream}: not carried here")
-        state = self._streams.get((sender, stream))
-        if state is not None and epoch < state.epoch:
-            raise ProtocolError("replay", f"{sender}/{stream} epoch {epoch} < {state.epoch}")
-        if state is None or epoch > state.epoch:
+        peer = self._peers.get(sender)
+        switching = peer is not None and epoch != peer.epoch  # another process of the sender
+        if peer is None or not switching:
+            state = self._streams.get((sender, stream))
+        else:
+            if epoch < peer.epoch and epoch != peer.previous_epoch:
+                raise ProtocolError("replay", f"{sender}/{stream} epoch {epoch} < {peer.epoch}")
+            if now_ns - peer.accepted_now_ns < EPOCH_SILENCE_NS:
+                raise ProtocolError(
+                    "replay", f"{sender}/{stream} epoch {epoch} while epoch {peer.epoch} is live"
+                )
+            state = peer.previous_streams.get(stream) if epoch == peer.previous_epoch else None
+        if state is None:
             state = _StreamState(epoch)  # committed below, once everything has passed
+        window_anew = False
         if not state.window.check(seq):
-            raise ProtocolError("replay", f"{sender}/{stream} seq {seq}")
-        lifespan = self.lifespan_ns[stream]
-        if state.newest_sent_ns is not None and sent_ns < state.newest_sent_ns - lifespan:
-            raise ProtocolError(
-                "stale",
-                f"{sender}/{stream} sent {state.newest_sent_ns - sent_ns} ns before the newest",
+            # Older than the window yet sent after everything accepted: no replay (a replayed
+            # datagram was sent before the newest), but a window whose top was implausible (a
+            # peer's seq jump): it starts anew here rather than lock the sender out.
+            window_anew = (
+                state.window.behind(seq)
+                and state.newest_sent_ns is not None
+                and sent_ns > state.newest_sent_ns
             )
-        known_epoch = self._peer_epochs.get(sender)
-        new_process = known_epoch is not None and epoch > known_epoch
+            if not window_anew:
+                raise ProtocolError("replay", f"{sender}/{stream} seq {seq}")
+        elif state.window_floor_sent_ns is not None and sent_ns <= state.window_floor_sent_ns:
+            raise ProtocolError("replay", f"{sender}/{stream} seq {seq}, sent before its window began")
+        lifespan = self.lifespan_ns[stream]
+        newest_sent_ns = state.newest_sent_ns
         clock = self.clocks.get(sender)
         # A restarted peer may run another clock: the old estimate cannot judge its age.
-        if stream not in UNCLOCKED_STREAMS and clock is not None and clock.synced and not new_process:
-            age = now_ns - clock.to_local(sent_ns)
+        clocked = stream not in UNCLOCKED_STREAMS and clock is not None and clock.synced and not switching
+        if clocked and newest_sent_ns is not None and clock.to_local(newest_sent_ns) - now_ns > lifespan:  # type: ignore[union-attr]
+            newest_sent_ns = None  # a newest time beyond belief (taken before the clock was known)
+        if newest_sent_ns is not None and sent_ns < newest_sent_ns - lifespan:
+            raise ProtocolError(
+                "stale",
+                f"{sender}/{stream} sent {newest_sent_ns - sent_ns} ns before the newest",
+            )
+        if clocked:
+            age = now_ns - clock.to_local(sent_ns)  # type: ignore[union-attr]
             if age > lifespan:
                 raise ProtocolError("stale", f"{sender}/{stream} {age} ns old")
-        lead_bound = LEAD_NS.get(stream)
+            if -age > lifespan:  # a time this far ahead would make every real message stale
+                raise ProtocolError("stale", f"{sender}/{stream} {-age} ns ahead of the sender's clock")
+        lead_bound = self.lead_ns[stream]
         lead = sent_ns - now_ns
-        if lead_bound is not None and state.lead_ref_ns is not None and state.accepted_now_ns is not None:
+        if state.lead_ref_ns is not None and state.accepted_now_ns is not None:
             lead_bound += max(0, now_ns - state.accepted_now_ns) // LEAD_GROWTH_DIVISOR
             if lead > state.lead_ref_ns + lead_bound:
                 raise ProtocolError(
                     "stale", f"{sender}/{stream} {lead - state.lead_ref_ns} ns ahead of the sender's clock"
                 )
-        state.window.accept(seq)
-        if state.newest_sent_ns is None or sent_ns > state.newest_sent_ns:
+        if window_anew:
+            state.window.restart(seq)
+            state.window_floor_sent_ns = state.newest_sent_ns
+        else:
+            state.window.accept(seq)
+        if newest_sent_ns is None or sent_ns > newest_sent_ns:
             state.newest_sent_ns = sent_ns
-        if lead_bound is not None and (state.lead_ref_ns is None or lead > state.lead_ref_ns):
+        if state.lead_ref_ns is None or lead > state.lead_ref_ns:
             state.lead_ref_ns = lead
         state.accepted_now_ns = now_ns
+        if peer is None:
+            self._peers[sender] = peer = _PeerEpochs(epoch, now_ns)
+        elif switching:
+            self._switch_epoch(sender, peer, epoch)
+        peer.accepted_now_ns = now_ns
         self._streams[(sender, stream)] = state
-        if known_epoch is None or epoch > known_epoch:
-            self._peer_epochs[sender] = epoch
-            if new_process:
-                self.restarted.append(sender)
         return sender, message
+
+    def _switch_epoch(self, sender: str, peer: _PeerEpochs, epoch: int) -> None:
+        """`epoch` becomes the sender's current one, the current one the previous (its stream
+        states kept); the node is told the sender restarted."""
+        keys = [key for key in self._streams if key[0] == sender]
+        current = {key[1]: self._streams.pop(key) for key in keys}
+        if epoch == peer.previous_epoch:
+            self._streams.update({(sender, stream): state for stream, state in peer.previous_streams.items()})
+        peer.previous_epoch, peer.previous_streams = peer.epoch, current
+        peer.epoch = epoch
+        self.restarted.append(sender)
