@@ -14,6 +14,7 @@ from typing import Any
 
 from netem.argtypes import bounded_float, bounded_int, one_line_errors
 from wiremote.config.schema import DAY_S, INT64_MAX
+from wiremote.runs.lock import shown
 
 __all__ = [
     "BOUNDED",
@@ -61,9 +62,18 @@ BOUNDED: dict[str, Callable[[str], Any]] = {
 
 
 def out_dir(text: str) -> str:
-    """An argparse type: a run or sweep directory, which may not exist yet but is no file."""
+    """An argparse type: a run or sweep directory, which may not exist yet but is no file, and a
+    path the system can name (not empty, no NUL, no name beyond the file system's limits)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path: give the directory to write")
     if "\0" in text:
         raise argparse.ArgumentTypeError(f"{text!r}: not a path (a NUL in the name)")
+    try:
+        os.lstat(text)
+    except (FileNotFoundError, NotADirectoryError):
+        pass  # not there yet (or under a file: said below)
+    except OSError as e:  # a name too long, a loop of links: known now, not after the whole run
+        raise argparse.ArgumentTypeError(f"{shown(text)}: {e.strerror or e}") from None
     if os.path.lexists(text) and not os.path.isdir(text):
         raise argparse.ArgumentTypeError(f"{text} exists and is not a directory")
     ancestor = os.path.dirname(os.path.abspath(text))

@@ -14,8 +14,10 @@ from netem.argtypes import bounded_int
 from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
 from wiremote.config.resolution import resolve
 from wiremote.config.schema import Config, ConfigError, default_toml, json_schema
+from wiremote.runs.lock import add_force_option
 from wiremote.runs.writer import json_text
 
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 # The last simulated run's records, kept until the process ends: freeing its hundreds of
@@ -79,20 +81,38 @@ def load_config(args: argparse.Namespace) -> Config:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from wiremote.analysis.summary import format_table, sim_summary
+    from wiremote.runs.lock import DirectoryRefused, lock_run_directory, shown
     from wiremote.runs.writer import write_sim_run
     from wiremote.sim.simulator import simulate
 
     config = load_config(args)
-    # The run's records are no cycles and live until the process ends: the cyclic collector
-    # stays off while they are made and then leaves them be (it would scan them all once more).
-    gc.disable()
-    result = simulate(config, keep_events=True, wall_clock=time.perf_counter)
-    gc.freeze()
-    gc.enable()
-    _last_run[:] = [result]
-    summary = sim_summary(result)
-    if args.out:
-        write_sim_run(args.out, result, summary)
+    lock = None
+    if args.out:  # claimed before simulating: a directory in use or unwritable is said at once
+        try:
+            lock = lock_run_directory(args.out, "sim", fresh=True, force=args.force)
+        except DirectoryRefused as e:
+            print(e.line, file=sys.stderr)
+            return e.status
+    try:
+        # The run's records are no cycles and live until the process ends: the cyclic collector
+        # stays off while they are made and then leaves them be (it would scan them all once more).
+        gc.disable()
+        result = simulate(config, keep_events=True, wall_clock=time.perf_counter)
+        gc.freeze()
+        gc.enable()
+        _last_run[:] = [result]
+        summary = sim_summary(result)
+        if lock is not None:
+            try:
+                write_sim_run(args.out, result, summary)
+            except OSError as e:  # a full disk, a read-only directory: what was written is removed
+                where = f" ({shown(e.filename)})" if e.filename else ""
+                why = e.strerror or str(e)
+                print(f"wiremote sim: cannot write {shown(args.out)}: {why}{where}", file=sys.stderr)
+                return EXIT_FAILED
+    finally:
+        if lock is not None:
+            lock.release()
     if args.json:
         print(json_text(summary))
     else:
@@ -161,11 +181,28 @@ def _with_config(main):
     return command
 
 
+def _holding(name: str, dest: str, main):
+    """A command that writes the directory `args.<dest>`, as one that holds its lock (wiremote.runs.lock)
+    while it runs: a second writer of that directory is refused (one line, exit status 2)."""
+
+    def command(args: argparse.Namespace, config: Config) -> int:
+        from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+
+        try:
+            lock = lock_run_directory(getattr(args, dest), name)
+        except DirectoryRefused as e:
+            print(e.line, file=sys.stderr)
+            return e.status
+        with lock:
+            return main(args, config)
+
+    return command
+
+
 def _register_services(subparsers) -> None:
     from netem.cli import MIN_CONTROL_TOKEN_CHARS
     from wiremote.services import camera, controller, robot, soak, stack
     from wiremote.services.live import add_foxglove_option
-    from wiremote.services.run import add_force_option
 
     run = subparsers.add_parser(
         "run",
@@ -174,7 +211,9 @@ def _register_services(subparsers) -> None:
         "on the camera-controller and controller-robot links (profiles from the config), real UDP on "
         "127.0.0.1, for --duration; gather every node's log into the run directory (--out, default a "
         "fresh directory under runs/) and print the metrics. A random key is generated unless "
-        "WIREMOTE_KEY or WIREMOTE_KEY_FILE is set. Ctrl-C or SIGTERM stop everything cleanly.",
+        "WIREMOTE_KEY or WIREMOTE_KEY_FILE is set. Ctrl-C or SIGTERM stop everything cleanly: what was "
+        "logged is kept and summarised, result.json records the run as interrupted, and the exit status "
+        "is 128 + the signal's number (130, 143).",
     )
     add_run_options(run)
     run.add_argument(
@@ -200,6 +239,8 @@ def _register_services(subparsers) -> None:
     for module in (camera, controller, robot, soak):
         module.register(subparsers, add_run_options)
     stack.register(subparsers, add_run_options, add_config_options)
+    collect = subparsers.choices["collect"]
+    collect.set_defaults(func=_holding("collect", "run_dir", collect.get_default("func")))
     for name in ("camera", "controller", "robot", "link", "collect", "soak"):
         parser = subparsers.choices[name]
         parser.set_defaults(func=_with_config(parser.get_default("func")))
@@ -252,6 +293,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         "Deterministic for a seed; far faster than real time.",
     )
     add_run_options(sim)
+    add_force_option(sim)
     sim.set_defaults(func=cmd_sim)
     if only != "sim":
         from netem.cli import register as register_netem_commands

@@ -24,6 +24,7 @@ from wiremote.analysis.sweep import RESULTS, SweepError
 from wiremote.cli.args import REPEATS
 from wiremote.cli.sweep import add_batch_options, add_batch_output_options
 from wiremote.runs import layout
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -115,26 +116,42 @@ def cmd_map(args) -> int:
     from wiremote.analysis.figures import placement_map_figures
 
     try:
-        outcome = run_map(
-            args.out,
-            means_ms=parse_times_ms("--means", args.means),
-            jitters_ms=parse_times_ms("--jitters", args.jitters),
-            axis=parse_axis(args.axis) if args.axis is not None else None,
-            cuts=parse_cuts(args.cuts),
-            repeats=args.repeats,
-            template=args.profile,
-            config_file=args.config,
-            overrides=args.overrides,
-            seed=args.seed,
-            duration_s=args.duration,
-            jobs=args.jobs,
-            scheduler=args.scheduler,
-            progress=args.progress,
-        )
+        means_ms = parse_times_ms("--means", args.means)
+        jitters_ms = parse_times_ms("--jitters", args.jitters)
+        axis = parse_axis(args.axis) if args.axis is not None else None
+        cuts = parse_cuts(args.cuts)
     except SweepError as e:
         print(f"wiremote map: {e}", file=sys.stderr)
         return 2
-    outcome.files += placement_map_figures(outcome)
+    try:
+        # Held here, in the parent, over the runs, the table and the figures: the worker processes
+        # write nothing there.
+        lock = lock_run_directory(args.out, "map")
+    except DirectoryRefused as e:
+        print(e.line, file=sys.stderr)
+        return e.status
+    with lock:
+        try:
+            outcome = run_map(
+                args.out,
+                means_ms=means_ms,
+                jitters_ms=jitters_ms,
+                axis=axis,
+                cuts=cuts,
+                repeats=args.repeats,
+                template=args.profile,
+                config_file=args.config,
+                overrides=args.overrides,
+                seed=args.seed,
+                duration_s=args.duration,
+                jobs=args.jobs,
+                scheduler=args.scheduler,
+                progress=args.progress,
+            )
+        except SweepError as e:
+            print(f"wiremote map: {e}", file=sys.stderr)
+            return 2
+        outcome.files += placement_map_figures(outcome)
     if args.json:
         print(
             json_text(

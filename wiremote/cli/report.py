@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ from wiremote.analysis.report import (
 from wiremote.analysis.summary import format_table
 from wiremote.analysis.sweep import SweepError, check_metrics, format_cells
 from wiremote.cli.args import DURATION_S, SEED, out_dir
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -113,14 +116,22 @@ def cmd_report(args) -> int:
     out = Path(args.out) if args.out else None
     figures: list[Path] = []
     if not args.no_plots:
-        if runs:
-            figures += make_figures(runs, out)
-        try:
-            for s in sweeps:
-                figures += sweep_figures(s, metrics, out if len(sweeps) == 1 else None, args.x_keys)
-        except ReportError as e:
-            print(f"wiremote report: {e}", file=sys.stderr)
-            return 2
+        with contextlib.ExitStack() as held:
+            # Every directory a figure goes to is held (wiremote.runs.lock), as any writer's.
+            try:
+                for directory in _written(runs, sweeps, out):
+                    held.enter_context(lock_run_directory(directory, "report"))
+            except DirectoryRefused as e:
+                print(e.line, file=sys.stderr)
+                return e.status
+            if runs:
+                figures += make_figures(runs, out)
+            try:
+                for s in sweeps:
+                    figures += sweep_figures(s, metrics, out if len(sweeps) == 1 else None, args.x_keys)
+            except ReportError as e:
+                print(f"wiremote report: {e}", file=sys.stderr)
+                return 2
     summaries: dict[str, dict[str, Any]] = {}
     result: dict[str, Any] = {"runs": summaries, "figures": [str(f) for f in figures]}
     for run in runs:
@@ -145,3 +156,14 @@ def cmd_report(args) -> int:
     for f in figures:
         print(f"figure             {f}")
     return 0
+
+
+def _written(runs: list[RunData], sweeps: list[SweepData], out: Path | None) -> list[Path]:
+    """The directories the figures go to: each run's own, the overlays' (--out, else the first
+    run's), each sweep's (--out for a single sweep); each once, in a fixed order."""
+    found: list[Path] = [r.directory for r in runs if r.directory is not None]
+    if len(runs) > 1 and out is not None:
+        found.append(out)
+    found += [out if out is not None and len(sweeps) == 1 else s.directory for s in sweeps]
+    unique = {os.path.realpath(d): Path(d) for d in found}
+    return [unique[k] for k in sorted(unique)]

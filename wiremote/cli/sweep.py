@@ -7,6 +7,7 @@ import sys
 
 from wiremote.analysis.sweep import DEFAULT_METRICS, RESULTS, SweepError, format_cells, parse_grid, run_sweep
 from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -85,25 +86,37 @@ def register(subparsers) -> None:
 
 
 def cmd_sweep(args) -> int:
-    """Run (or resume) a sweep and print its cells; 2 for a bad grid or option."""
+    """Run (or resume) a sweep and print its cells; 2 for a bad grid or option, or a directory in
+    use by another writer."""
     try:
         grids = [parse_grid(g) for g in args.grids]
         if args.jobs is not None and args.jobs < 1:
             raise SweepError(f"--jobs {args.jobs}: expected at least 1")
-        outcome = run_sweep(
-            grids,
-            args.repeats,
-            args.out,
-            config_file=args.config,
-            overrides=args.overrides,
-            seed=args.seed,
-            duration_s=args.duration,
-            jobs=args.jobs,
-            scheduler=args.scheduler,
-            paired=args.paired,
-            metrics=args.metrics or DEFAULT_METRICS,
-            progress=args.progress,
-        )
+    except SweepError as e:
+        print(f"wiremote sweep: {e}", file=sys.stderr)
+        return 2
+    try:
+        # Held here, in the parent, for the whole sweep: the worker processes write nothing there.
+        lock = lock_run_directory(args.out, "sweep")
+    except DirectoryRefused as e:
+        print(e.line, file=sys.stderr)
+        return e.status
+    try:
+        with lock:
+            outcome = run_sweep(
+                grids,
+                args.repeats,
+                args.out,
+                config_file=args.config,
+                overrides=args.overrides,
+                seed=args.seed,
+                duration_s=args.duration,
+                jobs=args.jobs,
+                scheduler=args.scheduler,
+                paired=args.paired,
+                metrics=args.metrics or DEFAULT_METRICS,
+                progress=args.progress,
+            )
     except SweepError as e:
         print(f"wiremote sweep: {e}", file=sys.stderr)
         return 2

@@ -14,7 +14,9 @@ the tests take them from here. A run directory holds:
   `<node>.rx.csv` from the services (a restarted service's earlier files under
   `incarnations/<node>.<n>/`);
 - `result.json`: the run's summary, the `--json` object;
-- `run.mcap`: the run on Foxglove channels (wiremote.runs.mcap_log), written with the summary.
+- `run.mcap`: the run on Foxglove channels (wiremote.runs.mcap_log), written with the summary;
+- `.run.lock`: held (flock) by the command writing the directory, removed when it is done
+  (wiremote.runs.lock).
 
 A sweep directory holds `results.csv` (a row per run) and `sweep.json`.
 """
@@ -36,6 +38,7 @@ __all__ = [
     "REALTIME_TRUTH_COLUMNS",
     "RESULT",
     "RUN_FACTS",
+    "RUN_LOCK",
     "RX_COLUMNS",
     "SIM_TRUTH_COLUMNS",
     "SOAK_REPORT",
@@ -50,6 +53,7 @@ CONFIG = "config.toml"
 RESULT = "result.json"
 RUN_FACTS = "run.json"
 MCAP = "run.mcap"
+RUN_LOCK = ".run.lock"  # every writer of a run or sweep directory holds it (wiremote.runs.lock)
 GROUND_TRUTH = "ground_truth.csv"
 OLD_GROUND_TRUTH = "robot.ground_truth.csv"  # the services' name for it until the rename
 LINKS = "links.csv"

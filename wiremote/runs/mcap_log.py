@@ -26,6 +26,7 @@ well-known schemas below hold just the fields written here, as Foxglove document
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Iterator
@@ -324,37 +325,43 @@ def records(run: RunData) -> Iterator[tuple[str, int, dict]]:
 def write_mcap(run: RunData, path: str | Path) -> Path:
     """The run as an MCAP file: every channel's messages in time order, zstd-compressed chunks.
 
-    Written to a temporary name and renamed into place, so a kill leaves no half file."""
+    Written to a temporary name and renamed into place, so a kill leaves no half file; a write
+    that fails (a full disk) removes the temporary file before the error goes on."""
     from mcap.writer import CompressionType, Writer
 
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     ordered = sorted(records(run), key=lambda r: r[1])  # stable: channel order within a time
-    with open(tmp, "wb") as f:
-        writer = Writer(f, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="wiremote")
-        schema_ids: dict[str, int] = {}
-        channel_ids: dict[str, int] = {}
-        topics = [PATH, POSE, STATUS, COMMANDS, OBSERVATIONS, WATCHDOG, *map(link_topic, run.links)]
-        for topic in topics:  # every channel, even one without messages in this run
-            name = schema_of(topic)
-            if name not in schema_ids:
-                schema_ids[name] = writer.register_schema(
-                    name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode()
+    try:
+        with open(tmp, "wb") as f:
+            writer = Writer(f, compression=CompressionType.ZSTD)
+            writer.start(profile="", library="wiremote")
+            schema_ids: dict[str, int] = {}
+            channel_ids: dict[str, int] = {}
+            topics = [PATH, POSE, STATUS, COMMANDS, OBSERVATIONS, WATCHDOG, *map(link_topic, run.links)]
+            for topic in topics:  # every channel, even one without messages in this run
+                name = schema_of(topic)
+                if name not in schema_ids:
+                    schema_ids[name] = writer.register_schema(
+                        name=name, encoding="jsonschema", data=json.dumps(SCHEMAS[name]).encode()
+                    )
+                channel_ids[topic] = writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=schema_ids[name]
                 )
-            channel_ids[topic] = writer.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_ids[name]
-            )
-        sequence: dict[str, int] = {}
-        for topic, t, msg in ordered:
-            n = sequence[topic] = sequence.get(topic, -1) + 1
-            writer.add_message(
-                channel_id=channel_ids[topic],
-                log_time=max(t, 0),
-                publish_time=max(t, 0),
-                sequence=n,
-                data=json.dumps(msg, separators=(",", ":")).encode(),
-            )
-        writer.finish()
-    tmp.replace(path)
+            sequence: dict[str, int] = {}
+            for topic, t, msg in ordered:
+                n = sequence[topic] = sequence.get(topic, -1) + 1
+                writer.add_message(
+                    channel_id=channel_ids[topic],
+                    log_time=max(t, 0),
+                    publish_time=max(t, 0),
+                    sequence=n,
+                    data=json.dumps(msg, separators=(",", ":")).encode(),
+                )
+            writer.finish()
+        tmp.replace(path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     return path

@@ -10,6 +10,7 @@ last whole line and the log stops: it raises LogWriteError once, then drops rows
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -96,7 +97,16 @@ class CsvLog:
             if written == len(data):
                 self._size += written
             else:  # what a full disk does: part of the data, then ENOSPC on the next write
-                self._stop(f"short write ({written} of {len(data)} bytes)")
+                self._stop(f"short write ({written} of {len(data)} bytes){self._full(len(data) - written)}")
+
+    def _full(self, missing_bytes: int) -> str:
+        """': No space left on device' if the file system has no room for what a short write left
+        out (the reason the next write would give), else ''."""
+        try:
+            fs = os.fstatvfs(self._fd)
+        except OSError:
+            return ""
+        return f": {os.strerror(errno.ENOSPC)}" if fs.f_bavail * fs.f_frsize < missing_bytes else ""
 
     def _stop(self, reason: str) -> None:
         self.failed = reason
@@ -170,31 +180,51 @@ def write_result(directory: str | Path, summary: dict) -> None:
 
 
 def write_sim_run(out: str | Path, result: SimResult, summary: dict, mcap: bool = True) -> Path:
-    """A simulated run's directory: config, ground truth, events, datagrams, facts, summary and
-    (unless not `mcap`) run.mcap."""
+    """A simulated run's directory: config, ground truth, events, datagrams, facts, (unless not
+    `mcap`) run.mcap, and the summary last, so that a result.json says the run is all there.
+
+    On a write that fails (a full disk, a read-only directory: OSError) every file this call wrote
+    is removed before the error goes on: the run is in memory and made again in seconds, and a
+    half-written directory would pass for a run (and refuse the next `sim --out` without --force)."""
     directory = Path(out)
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / layout.CONFIG).write_text(tomli_w.dumps(result.config.as_tree()))
-    truth = result.truth
-    columns = layout.SIM_TRUTH_COLUMNS
-    with CsvLog(directory / layout.GROUND_TRUTH, columns, flush_rows=4096) as log:
-        for row in zip(*(truth[c].tolist() for c in columns), strict=True):
-            log.write(row)
-    for node, events in result.events.items():
-        write_events(directory, node, events)
-    with CsvLog(directory / layout.LINKS, layout.LINKS_COLUMNS, flush_rows=4096) as log:
-        for name, record in result.links.items():
-            for kind, sent, released in zip(record.kind, record.sent_ns, record.released_ns, strict=True):
-                log.write((name, kind, sent, released))
-    with CsvLog(directory / layout.LINK_DROPS, layout.LINK_DROPS_COLUMNS) as log:
-        for name, record in result.links.items():
-            for reason, count in record.dropped.items():
-                log.write((name, reason, count))
-    write_facts(directory, fresh=True, mode="sim", wall_s=result.wall_s)
-    write_result(directory, summary)
-    if mcap:
-        from wiremote.runs.mcap_log import write_mcap
-        from wiremote.runs.reader import from_sim
+    written: list[Path] = []
 
-        write_mcap(from_sim(result), directory / layout.MCAP)
+    def path(name: str) -> Path:
+        written.append(directory / name)
+        return directory / name
+
+    try:
+        path(layout.CONFIG).write_text(tomli_w.dumps(result.config.as_tree()))
+        truth = result.truth
+        columns = layout.SIM_TRUTH_COLUMNS
+        with CsvLog(path(layout.GROUND_TRUTH), columns, flush_rows=4096) as log:
+            for row in zip(*(truth[c].tolist() for c in columns), strict=True):
+                log.write(row)
+        for node, events in result.events.items():
+            for event_type in {type(event) for event in events}:
+                written.append(directory / layout.node_file(node, event_type.__name__))
+            write_events(directory, node, events)
+        with CsvLog(path(layout.LINKS), layout.LINKS_COLUMNS, flush_rows=4096) as log:
+            for name, record in result.links.items():
+                for kind, sent, released in zip(record.kind, record.sent_ns, record.released_ns, strict=True):
+                    log.write((name, kind, sent, released))
+        with CsvLog(path(layout.LINK_DROPS), layout.LINK_DROPS_COLUMNS) as log:
+            for name, record in result.links.items():
+                for reason, count in record.dropped.items():
+                    log.write((name, reason, count))
+        written.append(directory / layout.RUN_FACTS)
+        write_facts(directory, fresh=True, mode="sim", wall_s=result.wall_s)
+        if mcap:
+            from wiremote.runs.mcap_log import write_mcap
+            from wiremote.runs.reader import from_sim
+
+            write_mcap(from_sim(result), path(layout.MCAP))
+        written.append(directory / layout.RESULT)
+        write_result(directory, summary)
+    except BaseException:
+        for made in written:
+            with contextlib.suppress(OSError):
+                made.unlink()
+        raise
     return directory

@@ -13,8 +13,11 @@ metrics are computed from those logs alone (what `wiremote report` would read).
 A run that fails says so: a process that dies or is killed before the end stops the
 run, is named with its signal or exit status on one stderr line, and `result.json`
 carries a `failure` field (node, signal or status, when) and the measured duration;
-the exit status is 1. The run directory is held with a lock file (`.run.lock`, flock)
-for the life of the run, and one that holds a finished run is refused without --force.
+the exit status is 1. A signal (SIGINT, SIGTERM) stops the run the same way: the logs so far
+are summarised, `failure` says `interrupted by SIGTERM` (node: the command itself) and the exit
+status is 128 + the signal's number. The run directory is held with the lock every writer of a
+run directory takes (wiremote.runs.lock) for the life of the run, and one that holds a run is
+refused without --force.
 
 Because all processes share this host's monotonic clock, and `run` knows the
 clock offset and drift it injected into each, the logs give each datagram's true
@@ -24,11 +27,9 @@ clock-synchronised estimate, as a deployment on separate hosts would.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
 import errno
-import fcntl
 import json
 import os
 import secrets
@@ -46,6 +47,14 @@ from wiremote.analysis.summary import summarise
 from wiremote.config.schema import Config
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs import layout
+from wiremote.runs.lock import (  # noqa: F401  (add_force_option, holds_run, clear_run: used from here)
+    RUN_FILE_PATTERNS,
+    DirectoryRefused,
+    add_force_option,
+    clear_run,
+    holds_run,
+    lock_run_directory,
+)
 from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import RunDirectoryError, read_run
 from wiremote.runs.writer import write_facts, write_result
@@ -56,27 +65,15 @@ STOP_TIMEOUT_S = 5.0
 _PR_SET_PDEATHSIG = 1
 EXIT_FAILED = 1
 EXIT_USAGE = 2
-RUN_LOCK = ".run.lock"
+RUN_LOCK = layout.RUN_LOCK
 # Space set aside at start for run.json and result.json, released when the run is summarised:
 # a run stopped by a full disk still records why.
 RESULT_RESERVE = ".result.reserve"
 RESULT_RESERVE_BYTES = 256 * 1024
-# What a finished (or started) run leaves in its directory; --force removes these before a new run.
-RUN_FILE_PATTERNS = ("*.csv", "*.json", "*.log", "*.toml", "*.token", "*.tmp", "*.mcap", "*.prom")
 
 
 class RunError(RuntimeError):
     pass
-
-
-def add_force_option(parser: argparse.ArgumentParser) -> None:
-    """--force for the commands that write a real-time run directory (run, soak)."""
-    parser.add_argument(
-        "--force",
-        action="store_true",
-        help="replace the run already in --out (its logs and results are deleted first); without it a "
-        "directory holding a run is refused. A directory in use by a running run is always refused",
-    )
 
 
 def describe_exit(returncode: int) -> dict:
@@ -113,51 +110,69 @@ def space_left(directory: Path) -> str:
     return ""
 
 
-def holds_run(directory: Path) -> bool:
-    """Whether `directory` already holds a run (its config or facts)."""
-    return (directory / layout.RUN_FACTS).exists() or (directory / layout.CONFIG).exists()
-
-
-def clear_run(directory: Path) -> None:
-    """Remove what an earlier run left in `directory` (--force): its logs, facts, incarnations."""
-    for pattern in RUN_FILE_PATTERNS:
-        for path in directory.glob(pattern):
-            if path.is_file():
-                path.unlink()
-    incarnations = directory / layout.INCARNATIONS
-    if incarnations.is_dir():
-        import shutil
-
-        shutil.rmtree(incarnations)
-
-
 def claim_directory(directory: Path, force: bool, command: str) -> tuple[int | None, str | None]:
-    """Lock `directory` for a run (creating it): (lock fd, None), or (None, one-line refusal).
+    """Lock `directory` for a fresh run (wiremote.runs.lock): (lock fd, None), or (None, one-line
+    refusal). Refused if another process holds it, or if it holds a run and not `force`."""
+    try:
+        return lock_run_directory(directory, command, fresh=True, force=force).fd, None
+    except DirectoryRefused as e:
+        return None, e.line
 
-    Refused if another run holds it, or if it holds a finished run and not `force`."""
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        fd = os.open(directory / RUN_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as e:
-        return None, f"wiremote {command}: cannot use {directory}: {e.strerror or e}"
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        os.close(fd)
-        return None, f"wiremote {command}: {directory} is in use by another run"
-    if holds_run(directory):
-        if not force:
-            os.close(fd)
-            return None, (
-                f"wiremote {command}: {directory} holds a finished run; "
-                "give another --out, or --force to replace it"
-            )
-        try:
-            clear_run(directory)
-        except OSError as e:
-            os.close(fd)
-            return None, f"wiremote {command}: cannot clear {directory}: {e.strerror or e}"
-    return fd, None
+
+def interruption(signum: int, at_s: float | None, command: str) -> dict:
+    """The failure field of a run that a signal stopped: the command itself, the signal, when."""
+    name = signal.Signals(signum).name
+    return {
+        "node": command,
+        "signal": name,
+        "status": None,
+        "how": f"interrupted by {name}",
+        "at_s": None if at_s is None else round(at_s, 3),
+    }
+
+
+class Interrupted:
+    """SIGINT and SIGTERM caught while a run goes (the first one is kept) instead of ending the
+    process at once: the run then stops, its logs are summarised and the exit status is 128 + N."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.at_ns: int | None = None  # host monotonic
+        self._previous: dict = {}
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum, self.at_ns = signum, time.monotonic_ns()
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    def __enter__(self) -> Interrupted:
+        self._previous = {s: signal.signal(s, self._on_signal) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+
+    def record(self, system: System, command: str) -> None:
+        """Make the interruption the run's failure (unless a process failed first) and end its
+        measured window at the signal."""
+        if self.signum is None or system.failure is not None:
+            return
+        if system.go_ns is not None and self.at_ns is not None:
+            system.end_ns = max(system.go_ns, min(system.end_ns or self.at_ns, self.at_ns))
+        go, end = system.go_ns, system.end_ns
+        at_s = None if go is None or end is None else (end - go) * 1e-9
+        system.failure = interruption(self.signum, at_s, command)
+
+    @property
+    def exit_status(self) -> int:
+        """128 + the signal's number, as a shell reports a process the signal ended."""
+        assert self.signum is not None
+        return 128 + self.signum
 
 
 def free_ports(count: int) -> list[int]:
@@ -454,7 +469,8 @@ def run(
     `control_token` for the proxies' control API and /metrics (else a fresh one).
 
     Exit status: 0, 1 if a process failed or the run directory could not be written, 2 if
-    the directory is refused, 130 after Ctrl-C."""
+    the directory is refused (in use, or holding a run without `force`), 128 + N after signal N
+    (130 after Ctrl-C, 143 after SIGTERM: the run is recorded as failed, its logs kept)."""
     from wiremote.analysis.summary import format_table
 
     directory = Path(out) if out else default_out_dir(config)
@@ -471,22 +487,31 @@ def run(
         except LiveViewUnavailable as e:
             print(f"wiremote run: {e}", file=sys.stderr)
             return EXIT_USAGE
-    lock_fd, refusal = claim_directory(directory, force, "run")
-    if refusal is not None:
-        print(refusal, file=sys.stderr)
-        if view is not None:
-            view.close()
-        return EXIT_USAGE
-    try:
-        feed = None
-        if view is not None:
-            where = f"ws://{foxglove.host}:{view.port}"
-            print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
-            feed = DirectoryFeed(view, directory)
-        return _run(config, directory, key, as_json, format_table, metrics_base_port, feed, control_token)
-    finally:
-        if lock_fd is not None:
-            os.close(lock_fd)
+    with Interrupted() as interrupted:  # from the claim on: a signal then ends the run as a failure
+        try:
+            lock = lock_run_directory(directory, "run", fresh=True, force=force)
+        except DirectoryRefused as e:
+            print(e.line, file=sys.stderr)
+            if view is not None:
+                view.close()
+            return e.status
+        with lock:
+            feed = None
+            if view is not None:
+                where = f"ws://{foxglove.host}:{view.port}"
+                print(f"wiremote run: Foxglove live view on {where}", file=sys.stderr, flush=True)
+                feed = DirectoryFeed(view, directory)
+            return _run(
+                config,
+                directory,
+                key,
+                as_json,
+                format_table,
+                metrics_base_port,
+                feed,
+                interrupted,
+                control_token,
+            )
 
 
 def _run(
@@ -497,16 +522,11 @@ def _run(
     format_table,
     metrics_base_port,
     feed,
+    interrupted: Interrupted,
     control_token: str | None = None,
 ) -> int:
     system = System(config, directory, key, metrics_base_port=metrics_base_port, control_token=control_token)
     wall_start = time.perf_counter()
-    interrupted = []
-
-    def on_signal(signum, frame):
-        interrupted.append(signum)
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         try:
             system.start()
@@ -530,8 +550,6 @@ def _run(
         if feed is not None:
             feed.poll()
             feed.view.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     if system.failure is None:
         # A service that could not write its logs stops itself with status 1 (maybe only at stop).
         bad = {
@@ -547,13 +565,14 @@ def _run(
                               "at_s": None if ran_s is None else round(ran_s, 3)}  # fmt: skip
             if reason := last_line(directory / f"{name}.stderr.log") or space_left(directory):
                 system.failure["stderr"] = reason
+    interrupted.record(system, "run")
     facts = {"interrupted": True} if interrupted else {}
     summary, error = finish(system, config, time.perf_counter() - wall_start, "run", **facts)
     if system.failure is not None:  # one line: who failed, how, when, and what else went wrong
         also = "" if error is None else f" ({error.removeprefix('wiremote run: ')})"
         print(system.failure_line("run") + also, file=sys.stderr)
         if error is not None:
-            return EXIT_FAILED
+            return interrupted.exit_status if interrupted else EXIT_FAILED
     elif error is not None:
         print(error, file=sys.stderr)
         return EXIT_FAILED
@@ -565,6 +584,8 @@ def _run(
         print(f"run directory      {directory}")
     else:
         print(f"run directory      {directory} ({summary.get('error')})")
+    if interrupted:
+        return interrupted.exit_status
     if system.failure is not None:
         return EXIT_FAILED
-    return 130 if interrupted and interrupted[0] == signal.SIGINT else 0
+    return 0

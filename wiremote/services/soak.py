@@ -39,7 +39,9 @@ fault (the first phase, before any fault, is the baseline). Per phase the report
 
 A process that ends outside the schedule (a crash, an unplanned kill, a node that could not
 write its logs) stops the soak: it is named on one stderr line, `result.json` and `soak.json`
-carry a `failure` field and the measured duration, and the exit status is 1.
+carry a `failure` field and the measured duration, and the exit status is 1. A signal (SIGINT,
+SIGTERM) stops it as `wiremote run`'s does: the logs so far are reported, `failure` says
+`interrupted by SIGTERM`, and the exit status is 128 + the signal's number.
 
 A restarted node writes its logs afresh; the files of each earlier incarnation are moved
 to `incarnations/<node>.<n>/` first, and all incarnations are read for the report.
@@ -68,14 +70,14 @@ from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
 from wiremote.nodes.cuts import Placement
 from wiremote.runs import layout
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.reader import RunData, read_run
 from wiremote.runs.writer import json_text
 from wiremote.services.run import (
     EXIT_FAILED,
-    EXIT_USAGE,
+    Interrupted,
     System,
     add_force_option,
-    claim_directory,
     default_out_dir,
     finish,
     free_ports,
@@ -287,11 +289,19 @@ class SoakSystem(System):
         self._spawn(name, self.argv[name])
 
 
-def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_line=None) -> dict:
+def soak(
+    config: Config,
+    schedule: Schedule,
+    out: Path,
+    progress=None,
+    progress_line=None,
+    interrupted: Interrupted | None = None,
+) -> dict:
     """Run the schedule; return the report (also written to out/soak.json).
 
     A process that ends outside the schedule stops the soak: the report then has `failure`
-    (said through `progress_line`, one line) and `measured_s`; `error` if the directory failed."""
+    (said through `progress_line`, one line) and `measured_s`; `error` if the directory failed.
+    A signal caught by `interrupted` stops it too, recorded as the failure `interrupted by SIG…`."""
     duration = config["duration_s"]
     ports = dict(zip(PROXY_OF, free_ports(len(PROXY_OF)), strict=True))
     extra = {PROXY_OF[link]: ["--control", f"127.0.0.1:{port}"] for link, port in ports.items()}
@@ -318,7 +328,7 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_
         next_sample = 0.0
         while True:
             t = (time.monotonic_ns() - go) * 1e-9
-            if t >= duration:
+            if t >= duration or interrupted:
                 break
             for f in list(active):
                 if t >= f.end_s:
@@ -356,10 +366,14 @@ def soak(config: Config, schedule: Schedule, out: Path, progress=None, progress_
                     progress_line(system.failure_line("soak"))
                 break
             time.sleep(TICK_S)
-        if system.failure is None:
+        if system.failure is None and not interrupted:
             boundaries.append((duration, proxy_stats()))
+    if interrupted:
+        interrupted.record(system, "soak")
+        if progress_line:
+            progress_line(system.failure_line("soak"))
     wall_s = time.perf_counter() - wall0
-    summary, error = finish(system, config, wall_s, "soak")
+    summary, error = finish(system, config, wall_s, "soak", **({"interrupted": True} if interrupted else {}))
     if error is not None or system.failure is not None and "deviation_mm" not in (summary or {}):
         # Nothing to analyse per phase: the failure (or the error) and the measured duration.
         report: dict[str, Any] = {
@@ -572,18 +586,25 @@ def main(args: argparse.Namespace, config: Config) -> int:
         else default_out_dir(config).with_name(default_out_dir(config).name + "-soak")
     )
     progress = None if args.json else (lambda line: print(line, flush=True))
-    lock_fd, refusal = claim_directory(out, getattr(args, "force", False), "soak")
-    if refusal is not None:
-        print(refusal, file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        report = soak(config, schedule, out, progress, lambda line: print(line, file=sys.stderr, flush=True))
-    except OSError as e:  # the run directory could not be written as the soak started
-        print(f"wiremote soak: {out}: {e.strerror or e}", file=sys.stderr)
-        return EXIT_FAILED
-    finally:
-        if lock_fd is not None:
-            os.close(lock_fd)
+    with Interrupted() as interrupted:  # from the claim on: a signal ends the soak as a failure
+        try:
+            lock = lock_run_directory(out, "soak", fresh=True, force=getattr(args, "force", False))
+        except DirectoryRefused as e:
+            print(e.line, file=sys.stderr)
+            return e.status
+        with lock:
+            try:
+                report = soak(
+                    config,
+                    schedule,
+                    out,
+                    progress,
+                    lambda line: print(line, file=sys.stderr, flush=True),
+                    interrupted,
+                )
+            except OSError as e:  # the run directory could not be written as the soak started
+                print(f"wiremote soak: {out}: {e.strerror or e}", file=sys.stderr)
+                return interrupted.exit_status if interrupted else EXIT_FAILED
     if report.get("error"):
         print(report["error"], file=sys.stderr)
     if args.json:
@@ -591,4 +612,6 @@ def main(args: argparse.Namespace, config: Config) -> int:
     elif "phases" in report:
         print(format_report(report))
         print(f"run directory      {out}")
+    if interrupted:
+        return interrupted.exit_status
     return 0 if report["all_recovered"] and not report.get("error") else EXIT_FAILED
