@@ -42,7 +42,7 @@ wheels: $(STAMP)
 
 # A long soak with the default fault schedule (10 minutes of faults and recoveries).
 soak: $(STAMP)
-	$(BIN)/wiremote soak --duration 600 --schedule deploy/soak-default.toml --out runs/soak-$$(date +%Y%m%d-%H%M%S)
+	$(BIN)/wiremote soak --duration 600 --out runs/soak-$$(date +%Y%m%d-%H%M%S)
 
 # Long, random property testing of every parser of outside input (the suite runs them derandomized).
 fuzz: $(STAMP)

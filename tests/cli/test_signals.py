@@ -69,7 +69,7 @@ def test_a_signal_ends_run_as_interrupted_with_128_plus_n(tmp_path, signum, stat
 
 def test_sigterm_ends_soak_as_interrupted_with_143(tmp_path):
     out = tmp_path / "soak"
-    schedule = Path(__file__).resolve().parents[2] / "deploy" / "soak-default.toml"
+    schedule = Path(__file__).resolve().parents[2] / "wiremote" / "services" / "soak-default.toml"
     proc = subprocess.Popen(
         [*WIREMOTE, "soak", "--duration", "60", "--schedule", str(schedule), "--out", str(out), "--json"],
         stdout=subprocess.PIPE,

@@ -22,7 +22,7 @@ from wiremote.services.run import claim_directory
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
 SHORT = ["--duration", "2", "--set", "warmup_s=1"]
-SCHEDULE = Path(__file__).resolve().parents[2] / "deploy" / "soak-default.toml"
+SCHEDULE = Path(__file__).resolve().parents[2] / "wiremote" / "services" / "soak-default.toml"
 
 
 def _contents(directory: Path) -> dict[str, bytes]:

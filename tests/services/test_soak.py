@@ -24,7 +24,7 @@ def test_the_default_soak_recovers_from_every_fault_and_loses_only_what_the_link
     # then gets a fresh run instead of the failed one's report. Every check is made and the
     # failures are reported together.
     config = resolve(None, [], duration_s=DURATION_S)
-    schedule = Schedule.load(str(ROOT / "deploy" / "soak-default.toml"), DURATION_S)
+    schedule = Schedule.load(str(ROOT / "wiremote" / "services" / "soak-default.toml"), DURATION_S)
     report = soak(config, schedule, tmp_path / "soak")
     failures = []
     for check in (_link_faults_recovered, _losses_are_the_links_drops, _memory_flat, _restarts_recovered):
@@ -72,3 +72,14 @@ def _memory_flat(report):
 def _restarts_recovered(report):
     for p in _phases(report, "kill"):
         assert p["recovered"], p
+
+
+def test_the_default_schedule_is_installed_with_the_package_and_loads():
+    """`wiremote soak` without --schedule reads the schedule shipped inside the package (it
+    pointed at a path that exists in no install), and a wheel carries it."""
+    from wiremote.services import soak as soak_module
+
+    assert soak_module.DEFAULT_SCHEDULE.is_file()
+    assert len(Schedule.load(str(soak_module.DEFAULT_SCHEDULE), 600.0).faults) > 10
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    assert '"wiremote.services" = ["soak-default.toml"]' in pyproject

@@ -59,7 +59,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -234,13 +234,19 @@ def _seconds(value, where: str) -> float:
 # --- the control API and /proc --------------------------------------------------------------------
 
 
+# Ten minutes of faults and recoveries (docs/soak.md), installed with the package.
+DEFAULT_SCHEDULE: Final = Path(__file__).resolve().parent / "soak-default.toml"
+
+
 def http(method: str, port: int, path: str, body: dict | None = None, token: str | None = None) -> dict:
     """One control API request to the proxy on loopback `port`, with the bearer `token`."""
     # Imported here: every command's parser imports this module, and urllib brings http and email.
     import urllib.request
 
     data = None if body is None else json.dumps(body).encode()
-    headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+    headers = {"Content-Type": "application/json"}  # the control API takes JSON bodies only
+    if token is not None:
+        headers["Authorization"] = f"Bearer {token}"
     req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", data=data, method=method, headers=headers)
     with urllib.request.urlopen(req, timeout=HTTP_TIMEOUT_S) as resp:
         return json.loads(resp.read())
@@ -568,8 +574,8 @@ def register(subparsers, add_run_options) -> None:
     p.add_argument(
         "--schedule",
         metavar="FILE.toml",
-        default=str(Path(__file__).resolve().parent.parent / "deploy" / "soak-default.toml"),
-        help="the fault schedule (default deploy/soak-default.toml)",
+        default=str(DEFAULT_SCHEDULE),
+        help="the fault schedule (default: the one installed with wiremote, soak-default.toml)",
     )
     p.set_defaults(func=main)
 
