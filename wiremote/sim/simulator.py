@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gc
 import heapq
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
@@ -101,111 +102,128 @@ def simulate(
     """Run one configuration in virtual time. `wall_clock` (e.g. time.perf_counter, passed by
     the CLI) only measures how long the run took: the simulation itself reads no clock."""
     wall_start = wall_clock() if wall_clock else 0.0
-    streams = build.rngs(config["seed"])
-    clocks = {n: build.clock_spec(config, n) for n in ("camera", "controller", "robot")}
-    camera = build.camera_node(config, clocks["camera"].local_ns(0), streams["camera"])
-    controller = build.controller_node(config, clocks["controller"].local_ns(0))
-    robot = build.robot_node(config, clocks["robot"].local_ns(0))
-    nodes: dict[str, Node] = {"camera": camera, "controller": controller, "robot": robot}
-    endpoints = {n: Endpoint(nodes[n], Codec(n, SIM_KEY, SIM_EPOCH)) for n in NODES}
-    world = build.world(config, streams["world"])
-    models = build.link_models(config, streams)
-    records = {name: LinkRecord() for name in models}
-    # Per link, the message type of each datagram: named once at the end (cheaper per datagram).
-    kinds: dict[str, list[type[Message]]] = {name: [] for name in models}
-    events: dict[str, list[Event]] = {name: [] for name in nodes}
-    end_ns = int(config["duration_s"] * 1e9)
-
-    # (true time, order, _TIMER or _DELIVER, node, (sender, datagram, what it parses to if
-    # known) to deliver or None)
-    heap: list[tuple[int, int, int, str, tuple[str, bytes, Parsed | None] | None]] = []
-    order = 0  # tie-breaker: equal times run in the order they were scheduled
-    scheduled: dict[str, int | None] = dict.fromkeys(nodes)
-    truth_rows: list[float] = []  # per robot tick, its row's values one after another
-
-    to_local, to_true = _clock_maps(clocks)
-    routes = _routes(models, kinds, records)
-    push = heapq.heappush
-
-    def schedule_timer(name: str, endpoint: Endpoint) -> None:
-        nonlocal order
-        local = endpoint.next_timer_ns()
-        if local is None:
-            scheduled[name] = None
-            return
-        t = to_true[name](local)
-        if scheduled[name] != t:
-            scheduled[name] = t
-            order += 1
-            push(heap, (t, order, _TIMER, name, None))
-
-    def drain(name: str, endpoint: Endpoint, now_ns: int) -> None:
-        nonlocal order
-        outgoing = endpoint.datagrams_to_send()
-        if outgoing:
-            node_routes = routes[name]
-            for peer, datagram, parsed in outgoing:
-                submit, link_kinds, record = node_routes[peer]
-                # The UDP payload, MAC included, is what the proxy's `rate` counts too.
-                releases, dropped = submit(now_ns, len(datagram))
-                link_kinds.append(type(parsed[3]))
-                record.sent_ns.append(now_ns)
-                if not releases:
-                    record.released_ns.append(-1)
-                    reason = dropped or "loss"
-                    record.dropped[reason] = record.dropped.get(reason, 0) + 1
-                    continue
-                # Its arrival is its first intact copy's, as the receiver logs it; a datagram
-                # whose every copy is corrupted never arrives (lost, as in real time). Every
-                # copy reaches the receiver's endpoint, which refuses a corrupted one (auth)
-                # and a duplicate (replay), as the services do.
-                arrived_ns = -1
-                for at_ns, corrupt_bit in releases:
-                    if corrupt_bit is not None:
-                        record.dropped["corrupt"] = record.dropped.get("corrupt", 0) + 1
-                        order += 1
-                        push(
-                            heap,
-                            (at_ns, order, _DELIVER, peer, (name, _flipped(datagram, corrupt_bit), None)),
-                        )
-                        continue
-                    if arrived_ns < 0 or at_ns < arrived_ns:
-                        arrived_ns = at_ns
-                    order += 1
-                    # An intact copy is known to parse to what it was encoded from.
-                    push(heap, (at_ns, order, _DELIVER, peer, (name, datagram, parsed)))
-                record.released_ns.append(arrived_ns)
-        produced = endpoint.take_events()
-        if keep_events:
-            events[name].extend(produced)
-        # schedule_timer(name, endpoint), inlined: it follows every input.
-        local = endpoint.next_timer_ns()
-        if local is None:
-            scheduled[name] = None
-            return
-        t = to_true[name](local)
-        if scheduled[name] != t:
-            scheduled[name] = t
-            order += 1
-            push(heap, (t, order, _TIMER, name, None))
-
-    for name, endpoint in endpoints.items():
-        schedule_timer(name, endpoint)
-    robot_end, camera_end, ctrl_end = endpoints["robot"], endpoints["camera"], endpoints["controller"]
-    robot_local, camera_local, ctrl_local = to_local["robot"], to_local["camera"], to_local["controller"]
-    pop = heapq.heappop
+    run = _Run(config, keep_events)
     # The loop makes no reference cycles, only many small records that the cyclic collector
     # would rescan again and again (every event is kept): it stays off until the loop is done.
     collecting = gc.isenabled()
     gc.disable()
     try:
+        run.until(int(config["duration_s"] * 1e9))
+    finally:
+        if collecting:
+            gc.enable()
+    return run.result(wall_clock() - wall_start if wall_clock else 0.0)
+
+
+# A heap entry: (true time, order, _TIMER or _DELIVER, node, (sender, datagram, what it parses
+# to if known) to deliver, or None). `order` breaks ties: equal times run as scheduled.
+_Entry = tuple[int, int, int, str, tuple[str, bytes, Parsed | None] | None]
+
+
+class _Run:
+    """One simulated run: the participants (three endpoints and the world), the link models
+    between them, and the heap of what happens next, in true time."""
+
+    def __init__(self, config: Config, keep_events: bool):
+        self.config, self.keep_events = config, keep_events
+        streams = build.rngs(config["seed"])
+        self.clocks = {n: build.clock_spec(config, n) for n in NODES}
+        self.camera = build.camera_node(config, self.clocks["camera"].local_ns(0), streams["camera"])
+        self.controller = build.controller_node(config, self.clocks["controller"].local_ns(0))
+        self.robot = build.robot_node(config, self.clocks["robot"].local_ns(0))
+        nodes: dict[str, Node] = {"camera": self.camera, "controller": self.controller, "robot": self.robot}
+        self.endpoints = {n: Endpoint(nodes[n], Codec(n, SIM_KEY, SIM_EPOCH)) for n in NODES}
+        self.world = build.world(config, streams["world"])
+        models = build.link_models(config, streams)
+        self.records = {name: LinkRecord() for name in models}
+        # Per link, the message type of each datagram: named once at the end (cheaper per datagram).
+        self.kinds: dict[str, list[type[Message]]] = {name: [] for name in models}
+        self.routes = _routes(models, self.kinds, self.records)
+        self.events: dict[str, list[Event]] = {name: [] for name in NODES}
+        self.truth_rows: list[float] = []  # per robot tick, its row's values one after another
+        self.to_local, self.to_true = _clock_maps(self.clocks)
+        self.heap: list[_Entry] = []
+        self.order = itertools.count()
+        self.scheduled: dict[str, int | None] = dict.fromkeys(NODES)  # each node's pending timer
+        for name, endpoint in self.endpoints.items():
+            self._schedule(name, endpoint)
+
+    def _schedule(self, name: str, endpoint: Endpoint) -> None:
+        """The node's next timer on the heap (its clock's deadline in true time)."""
+        local = endpoint.next_timer_ns()
+        if local is None:
+            self.scheduled[name] = None
+            return
+        t = self.to_true[name](local)
+        if self.scheduled[name] != t:
+            self.scheduled[name] = t
+            heapq.heappush(self.heap, (t, next(self.order), _TIMER, name, None))
+
+    def _after_input(self, name: str, endpoint: Endpoint, now_ns: int) -> None:
+        """What a node did with an input: its datagrams onto their links, its events kept, its
+        next timer scheduled."""
+        outgoing = endpoint.datagrams_to_send()
+        if outgoing:
+            node_routes = self.routes[name]
+            for peer, datagram, parsed in outgoing:
+                self._carry(node_routes[peer], name, peer, datagram, parsed, now_ns)
+        produced = endpoint.take_events()
+        if self.keep_events:
+            self.events[name].extend(produced)
+        self._schedule(name, endpoint)
+
+    def _carry(
+        self, route: _Route, sender: str, peer: str, datagram: bytes, parsed: Parsed, now_ns: int
+    ) -> None:
+        """One datagram over its link: each copy the model releases onto the heap, recorded."""
+        submit, link_kinds, record = route
+        # The UDP payload, MAC included, is what the proxy's `rate` counts too.
+        releases, dropped = submit(now_ns, len(datagram))
+        link_kinds.append(type(parsed[3]))
+        record.sent_ns.append(now_ns)
+        if not releases:
+            record.released_ns.append(-1)
+            reason = dropped or "loss"
+            record.dropped[reason] = record.dropped.get(reason, 0) + 1
+            return
+        # Its arrival is its first intact copy's, as the receiver logs it; a datagram whose every
+        # copy is corrupted never arrives (lost, as in real time). Every copy reaches the
+        # receiver's endpoint, which refuses a corrupted one (auth) and a duplicate (replay), as
+        # the services do. An intact copy is known to parse to what it was encoded from.
+        heap, order, push = self.heap, self.order, heapq.heappush
+        arrived_ns = -1
+        for at_ns, corrupt_bit in releases:
+            if corrupt_bit is not None:
+                record.dropped["corrupt"] = record.dropped.get("corrupt", 0) + 1
+                push(
+                    heap,
+                    (at_ns, next(order), _DELIVER, peer, (sender, _flipped(datagram, corrupt_bit), None)),
+                )
+                continue
+            if arrived_ns < 0 or at_ns < arrived_ns:
+                arrived_ns = at_ns
+            push(heap, (at_ns, next(order), _DELIVER, peer, (sender, datagram, parsed)))
+        record.released_ns.append(arrived_ns)
+
+    def until(self, end_ns: int) -> None:
+        """Everything that happens up to end_ns (true time), in order."""
+        heap, pop, scheduled, world = self.heap, heapq.heappop, self.scheduled, self.world
+        camera, controller, robot, endpoints = self.camera, self.controller, self.robot, self.endpoints
+        robot_end, camera_end, ctrl_end = endpoints["robot"], endpoints["camera"], endpoints["controller"]
+        to_local = self.to_local
+        robot_local, camera_local, ctrl_local = to_local["robot"], to_local["camera"], to_local["controller"]
+        after_input, truth_rows = self._after_input, self.truth_rows
         while heap:
             t, _, kind, name, payload = pop(heap)
             if t > end_ns:
                 break
-            if kind == _TIMER:
-                if scheduled[name] != t:
-                    continue  # superseded
+            if kind == _DELIVER:
+                assert payload is not None
+                source, datagram, parsed = payload
+                endpoint = endpoints[name]
+                endpoint.receive(datagram, source, to_local[name](t), parsed)
+                after_input(name, endpoint, t)
+            elif scheduled[name] == t:  # else superseded
                 scheduled[name] = None
                 if name == "robot":
                     if world.robot_timer(robot, t, robot_local(t)):
@@ -213,28 +231,21 @@ def simulate(
                         cmd_left, cmd_right = world.commanded
                         act_left, act_right = world.actual
                         truth_rows.extend((t, x, y, theta, cmd_left, cmd_right, act_left, act_right))
-                    drain(name, robot_end, t)
+                    after_input(name, robot_end, t)
                 elif name == "camera":
                     local = camera_local(t)
                     camera.handle_timer(local, world.pose_at(t) if camera.capture_due(local) else None)
-                    drain(name, camera_end, t)
+                    after_input(name, camera_end, t)
                 else:
                     controller.handle_timer(ctrl_local(t))
-                    drain(name, ctrl_end, t)
-            else:
-                assert payload is not None
-                source, datagram, parsed = payload
-                endpoint = endpoints[name]
-                endpoint.receive(datagram, source, to_local[name](t), parsed)
-                drain(name, endpoint, t)
-    finally:
-        if collecting:
-            gc.enable()
+                    after_input(name, ctrl_end, t)
 
-    for link, record in records.items():
-        record.kind = [k.__name__ for k in kinds[link]]
-    wall_s = wall_clock() - wall_start if wall_clock else 0.0
-    return SimResult(config, wall_s, _truth_table(truth_rows), events, records, clocks)
+    def result(self, wall_s: float) -> SimResult:
+        for link, record in self.records.items():
+            record.kind = [k.__name__ for k in self.kinds[link]]
+        return SimResult(
+            self.config, wall_s, _truth_table(self.truth_rows), self.events, self.records, self.clocks
+        )
 
 
 def _clock_maps(

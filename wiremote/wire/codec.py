@@ -657,13 +657,14 @@ class Codec:
         clock = self.clocks.get(sender)
         # A restarted peer may run another clock: the old estimate cannot judge its age.
         clocked = stream not in UNCLOCKED_STREAMS and clock is not None and clock.synced and not switching
-        if clocked and newest_sent_ns is not None and clock.to_local(newest_sent_ns) - now_ns > lifespan:  # type: ignore[union-attr]
-            newest_sent_ns = None  # a newest time beyond belief (taken before the clock was known)
         if newest_sent_ns is not None and sent_ns < newest_sent_ns - lifespan:
-            raise ProtocolError(
-                "stale",
-                f"{sender}/{stream} sent {newest_sent_ns - sent_ns} ns before the newest",
-            )
+            if clocked and clock.to_local(newest_sent_ns) - now_ns > lifespan:  # type: ignore[union-attr]
+                newest_sent_ns = None  # a newest time beyond belief (taken before the clock was known)
+            else:
+                raise ProtocolError(
+                    "stale",
+                    f"{sender}/{stream} sent {newest_sent_ns - sent_ns} ns before the newest",
+                )
         if clocked:
             age = now_ns - clock.to_local(sent_ns)  # type: ignore[union-attr]
             if age > lifespan:
