@@ -48,8 +48,9 @@ as late, by that path's jitter (netem/SEMANTICS.md, "Send time and the release l
 Bad input from the network never raises out of `datagram_received`: oversize
 datagrams, send errors and ICMP errors are dropped, counted by reason in the
 direction's statistics, and logged (rate-limited, one line, no traceback). A new
-client in a full table (`max_clients`) evicts the idlest mapping, so a restarted
-node always gets in.
+client in a full table (`max_clients`) evicts the idlest of the longest-open mappings
+(EVICTION_SAMPLE), so a restarted node always gets in, at a cost that no flood of new
+sources makes grow.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ import asyncio
 import bisect
 import contextlib
 import dataclasses
+import itertools
 import logging
 import os
 import select
@@ -69,7 +71,7 @@ import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -242,6 +244,10 @@ class _RxSocket:
         if new > 0:
             self.drops_seen = total
             self.link.count_drop("socket_overflow", new)
+
+
+# How many of a full table's mappings (the longest open) a new client's eviction looks at.
+EVICTION_SAMPLE: Final = 64
 
 
 @dataclass(frozen=True)
@@ -1051,7 +1057,12 @@ class UdpProxy:
             # A full table makes room rather than refuse: a restarted node (a new
             # source port) must always get in, even past a flood of spoofed ports.
             # Ones with copies still due go last: their socket is about to send.
-            idlest = min(self.mappings.values(), key=lambda m: (m.pending > 0, m.last_active_ns))
+            # The idlest of the EVICTION_SAMPLE longest open (the table keeps the order they
+            # opened in): a scan of the whole table for every new client made a flood of
+            # spoofed sources cost O(table) a datagram, and the proxy fell seconds behind
+            # every real client (100% loss for 10 s after 20k sources in 2 s).
+            oldest = itertools.islice(self.mappings.values(), EVICTION_SAMPLE)
+            idlest = min(oldest, key=lambda m: (m.pending > 0, m.last_active_ns))
             self._close_mapping(idlest)
             self.evicted_mappings += 1
             self.events.warning(
