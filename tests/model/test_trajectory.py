@@ -12,7 +12,10 @@ from wiremote.model.trajectory import (
     circle,
     figure_eight,
     line,
+    locate_on_path,
     polyline,
+    refind_progress,
+    select_target,
     waypoints_from_csv,
 )
 
@@ -194,3 +197,142 @@ def test_monotonic_track_chooses_the_scan_in_orders_vertices(path, noise_mm):
         vertices = len(path.points_mm) - 1 if path.closed else len(path.points_mm)
         chosen = path._monotonic_vertices(xy, window, vertices)
         assert np.array_equal(chosen, _scan_in_order(path, xy, window))
+
+
+# --- re-finding the progress (a node restarted mid-run) -------------------------------------------
+
+FIGURE8 = PATHS["figure8"]
+CROSSING_MM = FIGURE8.length_mm / 2  # the figure-eight's second pass through the origin
+
+
+def tangent_rad(path, s_mm: float) -> float:
+    """The path's direction of travel at arc length s_mm."""
+    (x0, y0), (x1, y1) = path.point_at(s_mm - 1.0), path.point_at(s_mm + 1.0)
+    return math.atan2(y1 - y0, x1 - x0)
+
+
+def along_gap_mm(path, a_mm: float, b_mm: float) -> float:
+    """|a − b| along the path, the shorter way round a closed one."""
+    gap = abs(a_mm - b_mm)
+    return min(gap % path.length_mm, path.length_mm - gap % path.length_mm) if path.closed else gap
+
+
+@pytest.mark.parametrize("name", PATHS)
+@pytest.mark.parametrize("fraction", [0.03, 0.15, 0.3, 0.45, 0.55, 0.7, 0.85, 0.97])
+def test_a_pose_on_the_path_is_found_where_it_is(name, fraction):
+    """On the path, heading along it: its own arc length, wherever it is (both of the figure-eight's
+    lobes: the right one is its first half, the left one its second)."""
+    path = PATHS[name]
+    s = fraction * path.length_mm
+    x, y = path.point_at(s)
+    assert locate_on_path(path, Pose(x, y, tangent_rad(path, s))) == pytest.approx(s, abs=0.5)
+
+
+@pytest.mark.parametrize(
+    ("heading_deg", "expected_mm"),
+    [
+        (45.0, 0.0),
+        (135.0, CROSSING_MM),
+        (30.0, 0.0),
+        (150.0, CROSSING_MM),
+        (-50.0, 0.0),
+        (-130.0, CROSSING_MM),
+    ],
+)
+def test_at_the_crossing_the_branch_along_the_heading_wins(heading_deg, expected_mm):
+    """Both branches pass through the origin (the first at 45°, the second at 135°): the heading
+    picks one, the branch closest to it (also for a heading nearer the reverse of either)."""
+    s = locate_on_path(FIGURE8, Pose(0.0, 0.0, math.radians(heading_deg)))
+    assert along_gap_mm(FIGURE8, s, expected_mm) < 0.5
+    assert 0.0 <= s < FIGURE8.length_mm
+
+
+@pytest.mark.parametrize("heading_deg", [45.0, 135.0])
+@pytest.mark.parametrize("offset", [(0.0, 12.0), (0.0, -12.0), (-12.0, 0.0), (12.0, 0.0), (5.0, 5.0)])
+def test_off_the_crossing_the_heading_still_picks_the_branch(heading_deg, offset):
+    """A few mm from the origin (noise, a tracking error) both branches are near; the heading's
+    branch is taken, at its nearest point."""
+    pose = Pose(*offset, math.radians(heading_deg))
+    s = locate_on_path(FIGURE8, pose)
+    own = 0.0 if heading_deg == 45.0 else CROSSING_MM
+    assert along_gap_mm(FIGURE8, s, own) < 20.0
+    nearest_on_branch = min(
+        math.dist(offset, FIGURE8.point_at(own + ds)) for ds in np.arange(-30.0, 30.0, 0.1)
+    )
+    assert math.dist(offset, FIGURE8.point_at(s)) == pytest.approx(nearest_on_branch, abs=0.05)
+
+
+@pytest.mark.parametrize("heading_deg", [-90.0, 90.0, 0.0])
+def test_off_the_path_the_nearest_branch_is_kept_whatever_the_heading(heading_deg):
+    """50 mm outside the right lobe's far end (300, 0): the only branch near is that end, facing
+    along it, across it or back: the control law turns the robot there."""
+    s = locate_on_path(FIGURE8, Pose(350.0, 0.0, math.radians(heading_deg)))
+    assert s == pytest.approx(FIGURE8.length_mm / 4, abs=0.5)
+    assert FIGURE8.point_at(s) == pytest.approx((300.0, 0.0), abs=0.01)
+
+
+def test_off_the_path_between_branches_the_heading_decides():
+    """Inside the right lobe on its axis, (150.9, 0): its upper half (travelled eastwards) and its
+    lower half (westwards) are equally near, mirror images; the robot's heading picks the half."""
+    inside = (FIGURE8.point_at(200.0)[0], 0.0)
+    quarter = FIGURE8.points_mm[FIGURE8.s_mm < FIGURE8.length_mm / 4]
+    upper_s = float(FIGURE8.s_mm[np.hypot(*(quarter - inside).T).argmin()])  # 113 mm, 105 mm away
+    lower_s = CROSSING_MM - upper_s
+    east = locate_on_path(FIGURE8, Pose(*inside, 0.0))
+    west = locate_on_path(FIGURE8, Pose(*inside, math.pi))
+    assert east == pytest.approx(upper_s, abs=1.0)
+    assert west == pytest.approx(lower_s, abs=1.0)
+
+
+def test_an_open_path_is_located_within_its_ends():
+    path = PATHS["line"]
+    assert locate_on_path(path, Pose(-20.0, 5.0, 0.0)) == 0.0
+    assert locate_on_path(path, Pose(520.0, -5.0, math.pi)) == path.length_mm
+    assert locate_on_path(path, Pose(250.0, 40.0, math.pi)) == pytest.approx(250.0)
+
+
+@pytest.mark.parametrize("name", PATHS)
+@pytest.mark.parametrize("noise", [(0.0, 0.0, 0.0), (1.5, -2.0, 0.02), (-3.0, 2.5, -0.03)])
+def test_at_the_paths_start_the_progress_stays_zero(name, noise):
+    """A run's start: the robot at the start pose (the camera's noise on it, even just behind the
+    start of a closed path) keeps progress 0, so the first target is the one selected before."""
+    path = PATHS[name]
+    x0, y0, theta0 = path.start_pose()
+    pose = Pose(x0 + noise[0], y0 + noise[1], theta0 + noise[2])
+    assert refind_progress(path, pose, 0.0, 60.0) == 0.0
+    fresh = TargetSelector(path, 40.0)
+    assert fresh.target_for(pose) == select_target(path, pose, 0.0, 40.0, 60.0)[1]
+
+
+def test_refinding_keeps_a_progress_that_is_the_robots_and_replaces_one_that_is_not():
+    s_robot = 700.0
+    pose = Pose(*FIGURE8.point_at(s_robot), tangent_rad(FIGURE8, s_robot))
+    assert refind_progress(FIGURE8, pose, 680.0, 60.0) == 680.0  # within the walk: as it was
+    two_laps_on = 680.0 + 2 * FIGURE8.length_mm
+    assert refind_progress(FIGURE8, pose, two_laps_on, 60.0) == two_laps_on  # laps kept
+    assert refind_progress(FIGURE8, pose, 0.0, 60.0) == pytest.approx(s_robot, abs=0.5)
+    assert refind_progress(FIGURE8, pose, 1500.0, 60.0) == pytest.approx(s_robot, abs=0.5)
+
+
+def test_a_fresh_selector_starts_from_the_robot_and_follows_it_through_the_crossing():
+    """A node started with the robot on the second branch 100 mm before the crossing: the
+    progress is found there (not at the path's start, 914 mm away along it) and follows the robot
+    through the crossing on its own branch."""
+    selector = TargetSelector(FIGURE8, 40.0)
+    s = CROSSING_MM - 100.0
+    for _ in range(60):
+        pose = Pose(*FIGURE8.point_at(s), tangent_rad(FIGURE8, s))
+        target = selector.target_for(pose)
+        assert selector.progress_mm == pytest.approx(s, abs=1.0)
+        assert target == pytest.approx(FIGURE8.point_at(s + 40.0), abs=1.0)
+        s += 5.0
+
+
+def test_a_progress_taken_from_the_peer_is_not_refound_and_forget_refinds():
+    selector = TargetSelector(FIGURE8, 40.0)
+    pose = Pose(*FIGURE8.point_at(700.0), tangent_rad(FIGURE8, 700.0))
+    selector.take_progress(0.0)  # cut 3: the controller's progress, whatever the pose
+    assert selector.start_for(pose) == 0.0
+    selector.forget()
+    assert selector.start_for(pose) == pytest.approx(700.0, abs=0.5)
+    assert selector.located

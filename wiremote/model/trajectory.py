@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from wiremote.model.kinematics import Pose
 
 __all__ = [
+    "BRANCH_TIE_MM",
     "MAX_WAYPOINT_FILE_BYTES",
     "SAMPLE_SPACING_MM",
     "ReferencePath",
@@ -30,7 +31,9 @@ __all__ = [
     "circle",
     "figure_eight",
     "line",
+    "locate_on_path",
     "polyline",
+    "refind_progress",
     "select_target",
     "waypoints_from_csv",
 ]
@@ -58,6 +61,9 @@ _GRID_MARGIN_MM = 40.0
 _COARSE_STEP = 16
 # Points per block of the vectorised searches: their temporaries stay small and are reused.
 _BLOCK_POINTS = 8192
+# Branches of a path within this much of the nearest one's distance are told apart by the heading
+# (locate_on_path): more than a camera's noise and a tracking error, less than a lobe's width.
+BRANCH_TIE_MM = 30.0
 
 # A closed curve's (x, y) coordinates (mm) at parameters t in [0, 2π).
 Curve = Callable[[NDArray[np.float64]], tuple[NDArray[np.float64], NDArray[np.float64]]]
@@ -723,19 +729,93 @@ def select_target(
     return progress_mm, path.point_at(progress_mm + lookahead_mm)
 
 
+def locate_on_path(path: ReferencePath, pose: Pose, branch_tie_mm: float = BRANCH_TIE_MM) -> float:
+    """Arc length (mm; in [0, length) on a closed path) of the point of the whole path nearest the
+    pose that is consistent with its heading, for a node that does not know the robot's progress.
+
+    Every branch of the path that passes within `branch_tie_mm` of the nearest distance is a
+    candidate (at the figure-eight's crossing two branches are equally near); of those, the one
+    whose direction of travel is closest to the heading wins, then the nearer. A robot facing
+    backwards on the only branch near it keeps that branch: the control law turns it round there.
+    """
+    closed = path.closed
+    vertices = len(path.points_mm) - 1 if closed else len(path.points_mm)
+    points = path.points_mm[:vertices]
+    d2 = (points[:, 0] - pose.x_mm) ** 2 + (points[:, 1] - pose.y_mm) ** 2
+    distance = np.sqrt(d2)
+    near = np.flatnonzero(distance <= distance.min() + branch_tie_mm)
+    # Runs of consecutive vertices are branches; on a closed path the run through the last vertex
+    # continues into the one through vertex 0.
+    runs = np.split(near, np.flatnonzero(np.diff(near) > 1) + 1)
+    if closed and len(runs) > 1 and runs[0][0] == 0 and runs[-1][-1] == vertices - 1:
+        runs = [np.concatenate([runs[-1], runs[0]]), *runs[1:-1]]
+    # Each vertex's direction of travel: its segment forward (backward from an open path's end).
+    ahead = path.points_mm[1:] - path.points_mm[:-1]
+    if not closed:
+        ahead = np.vstack([ahead, ahead[-1:]])
+    heading = np.array([math.cos(pose.theta_rad), math.sin(pose.theta_rad)])
+    best_key, best_vertex = (math.inf, math.inf, math.inf), 0
+    for run in runs:
+        vertex = int(run[int(distance[run].argmin())])
+        tangent = ahead[vertex]
+        norm = float(np.hypot(*tangent))
+        alignment = float(tangent @ heading) / norm if norm > 0 else -1.0
+        # Alignment first (rounded: equal headings tie exactly), then distance, then arc length.
+        key = (-round(alignment, 9), float(distance[vertex]), float(path.s_mm[vertex]))
+        if key < best_key:
+            best_key, best_vertex = key, vertex
+    # Exact on the segments either side of that vertex (a local walk of a step or two).
+    s = path.project_near(pose.x_mm, pose.y_mm, float(path.s_mm[best_vertex]), 2 * SAMPLE_SPACING_MM)
+    return s % path.length_mm if closed else min(max(s, 0.0), path.length_mm)
+
+
+def refind_progress(path: ReferencePath, pose: Pose, progress_mm: float, search_window_mm: float) -> float:
+    """The progress step 4 starts from at a node that has just (re)started, or whose progress may
+    no longer be the robot's: `progress_mm` if the robot is within `search_window_mm` of it along
+    the path, where select_target's local walk finds it (a run's start keeps progress 0, so it
+    selects as before), else the point `locate_on_path` finds on the whole path."""
+    s = locate_on_path(path, pose)
+    gap_mm = s - progress_mm
+    if path.closed:  # the shorter way round: a robot just behind the start has not begun a lap
+        half = 0.5 * path.length_mm
+        gap_mm = (gap_mm + half) % path.length_mm - half
+    return progress_mm if abs(gap_mm) <= search_window_mm else s
+
+
 class TargetSelector:
-    """Step 4 with its state: the point `lookahead_mm` ahead of the robot's progress along the path."""
+    """Step 4 with its state: the point `lookahead_mm` ahead of the robot's progress along the path.
+
+    The progress is re-found from the first pose it is given (`refind_progress`) and again after
+    `forget`: a node restarted mid-run resumes from the robot's pose, not from the path's start."""
 
     def __init__(self, path: ReferencePath, lookahead_mm: float, search_window_mm: float = 60.0) -> None:
         self.path = path
         self.lookahead_mm = lookahead_mm
         self.search_window_mm = search_window_mm
         self.progress_mm = 0.0
+        self.located = False  # whether progress_mm is known to be the robot's
+
+    def start_for(self, pose: Pose) -> float:
+        """The progress (mm) step 4 starts from for this pose: re-found first if not located."""
+        if not self.located:
+            self.progress_mm = refind_progress(self.path, pose, self.progress_mm, self.search_window_mm)
+            self.located = True
+        return self.progress_mm
+
+    def take_progress(self, progress_mm: float) -> None:
+        """Start step 4 from a progress the peer's step 4 started from (cut 3's stage message)."""
+        self.progress_mm = progress_mm
+        self.located = True
+
+    def forget(self) -> None:
+        """The progress may no longer be the robot's (the world it was read from restarted): the
+        next pose re-finds it."""
+        self.located = False
 
     def target_for(self, pose: Pose) -> tuple[float, float]:
         """The target point (mm) for a pose; advances the progress along the path."""
         self.progress_mm, target = select_target(
-            self.path, pose, self.progress_mm, self.lookahead_mm, self.search_window_mm
+            self.path, pose, self.start_for(pose), self.lookahead_mm, self.search_window_mm
         )
         return target
 

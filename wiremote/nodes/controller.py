@@ -87,6 +87,8 @@ class ControllerNode(Node):
         self._latest: tuple[int, int, Pose] | None = None  # (obs_seq, capture in our clock, pose)
         self._newest_obs_sent_ns: int | None = None  # the camera's clock: the order it sent them in
         self._learn_queue: deque[tuple[int, Pose]] = deque()
+        # The robot restarted: the next observation, not an older one, re-finds the progress.
+        self._refind_progress = False
         self._stream_due_ns: int | None = None
         self.echo_status = echo_status
         self._status_echoes: list[tuple[int, int]] = []  # (status seq, one-way delay) not yet echoed
@@ -136,6 +138,9 @@ class ControllerNode(Node):
                 return
             pose = estimate
         self._latest = (obs.seq, capture_ns, pose)
+        if self._refind_progress:
+            self._refind_progress = False
+            self.pipeline.selector.forget()
         self._events.append(ev.ObservationUsed(now_ns, obs.seq, now_ns - capture_ns))
         if self._learns:
             self._learn_queue.append((capture_ns, pose))
@@ -198,6 +203,9 @@ class ControllerNode(Node):
             self._newest_obs_sent_ns = None
         elif peer == "robot":
             self._last_applied_robot_ns = -1
+            # The robot's process hosts the world (services/robot.py): it may start again from
+            # the path's start, so step 4 re-finds the progress from the next observation.
+            self._refind_progress = True
 
     def _learn(self, now_ns: int) -> None:
         # Slip can only be solved over a span whose commands the robot has reported.
@@ -239,7 +247,8 @@ class ControllerNode(Node):
             # command it will apply: kept pending like a sent command, or the next prediction
             # would miss every command still in flight and the robot would oscillate.
             if self._sends_progress:
-                parts["progress"] = (steps.selector.progress_mm,)  # where the robot's step 4 starts
+                # Where the robot's step 4 starts: re-found from this pose first after a restart.
+                parts["progress"] = (steps.selector.start_for(pose),)
             target = steps.selector.target_for(pose)
             if self._targets:
                 parts["target"] = target

@@ -312,7 +312,7 @@ class RobotNode(Node):
             if self._takes_progress:
                 # Step 4 from the controller's progress, as the controller ran it on this pose: the
                 # two sides select the same target, whatever each saw before.
-                self.pipeline.selector.progress_mm = cast(CarriesProgress, message).progress_mm
+                self.pipeline.selector.take_progress(cast(CarriesProgress, message).progress_mm)
             target = self.pipeline.selector.target_for(pose)
         else:
             targeted = cast(CarriesTarget, message)
