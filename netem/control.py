@@ -218,6 +218,7 @@ class ControlServer(HttpServer):
         self._idle: dict[_Connection, None] = {}  # still sending their request, oldest first
         self._expected = None if token is None else f"Bearer {token}".encode()
         self._loader: ThreadPoolExecutor | None = None  # one thread: one large file in memory at a time
+        self._exposing: asyncio.Future[bytes] | None = None  # the /metrics text being made
         self.api = ToxiproxyApi(seed if proxy is None else proxy.config.seed)
         self.startup = None if proxy is None else self.api.adopt(name, proxy)
 
@@ -345,8 +346,7 @@ class ControlServer(HttpServer):
 
             if not metrics.available():
                 raise HttpError(501, metrics.MISSING)
-            text = metrics.exposition(lambda: metrics.proxy_families(self.api.running()))
-            return 200, text, metrics.CONTENT_TYPE
+            return 200, await self._metrics(), metrics.CONTENT_TYPE
         if self.api.matches(path):
             status, payload = await self.api.handle(method, path, body)
             return status, payload, JSON
@@ -356,6 +356,25 @@ class ControlServer(HttpServer):
                 return 204, None, JSON  # as Toxiproxy's server answers
         status, payload = await self.handle(method, path, body)
         return status, payload, JSON
+
+    async def _metrics(self) -> bytes:
+        """The proxies' exposition: the statistics read on the event loop (where the proxies
+        change them), the text made on a worker thread and shared by every scrape that comes
+        while it is made. With 64 proxies it is 2.8 MB and ~0.5-2 s of Python: made on the loop
+        for each scrape, 32 scrapes at once kept every other request waiting 22 s (64: 78 s)."""
+        from netem import metrics
+
+        if self._exposing is None:
+            stats = {name: proxy.stats() for name, proxy in self.api.running().items()}
+            self._exposing = asyncio.ensure_future(
+                asyncio.to_thread(metrics.exposition, lambda: metrics.proxy_families(stats))
+            )
+        exposing = self._exposing
+        try:
+            return await asyncio.shield(exposing)
+        finally:
+            if self._exposing is exposing and exposing.done():
+                self._exposing = None  # the next scrape reads the statistics afresh
 
     async def load_profile(self, text: str) -> Profile:
         """`check_profile(text)` on the worker thread; a 400 with one line if it fails."""

@@ -37,12 +37,12 @@ import contextlib
 import importlib.util
 import itertools
 import logging
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 from netem.buckets import DELAY_BUCKETS_S, le
 from netem.http import REQUEST_TIMEOUT_S, HttpError, HttpServer, http_response, read_request
-from netem.proxy import Address, UdpProxy
+from netem.proxy import Address
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +74,9 @@ def exposition(collect: Callable[[], Iterable[Any]]) -> bytes:
     return data
 
 
-def proxy_families(proxies: dict[str, UdpProxy]) -> Iterator[Any]:
-    """The metric families of every proxy in `proxies` (by name), read from its statistics."""
+def proxy_families(stats_by_name: Mapping[str, dict[str, Any]]) -> Iterator[Any]:
+    """The metric families of proxies from their statistics (UdpProxy.stats(), by name): read
+    where the proxies run, so that the text can be made on another thread."""
     from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
     labels = ["proxy", "direction"]
@@ -102,8 +103,7 @@ def proxy_families(proxies: dict[str, UdpProxy]) -> Iterator[Any]:
     errors = CounterMetricFamily(
         "wiremote_proxy_release_errors", "Errors of the release thread", labels=["proxy"]
     )
-    for name, proxy in sorted(proxies.items()):
-        stats = proxy.stats()
+    for name, stats in sorted(stats_by_name.items()):
         mappings.add_metric([name], stats["mappings"])
         errors.add_metric([name], stats["release_errors"])
         for direction in ("up", "down"):
