@@ -283,6 +283,10 @@ class StatusEcho:
 
 # --- clock synchronisation, any pair ------------------------------------------------
 
+# How long a sync exchange stays useful (ns): the wire refuses an older sync message as stale
+# (wiremote.wire.codec.LIFESPAN_NS), and a node waits that long for a reply.
+SYNC_LIFESPAN_NS: Final = 2_000_000_000
+
 
 @dataclass(frozen=True, slots=True)
 class SyncRequest:

@@ -25,6 +25,7 @@ from wiremote.nodes import events as ev
 from wiremote.nodes.clock import PeerClock
 from wiremote.nodes.events import Event
 from wiremote.nodes.messages import (
+    SYNC_LIFESPAN_NS,
     Message,
     SyncReply,
     SyncRequest,
@@ -47,6 +48,9 @@ STOP: Final = (0.0, 0.0)  # wheel speeds (left, right), mm/s
 # (33 ms), the wireless hop and a stage period of normal operation with two frames to spare.
 MAX_OBSERVATION_AGE_MS: Final = 250.0
 MAX_ECHOES_PER_STATUS: Final = 16
+# Sync requests waiting for their replies, per peer: a sync lifespan's worth at the shortest
+# interval (1 ms, config sync.*_interval_ms), a bound on memory, never reached otherwise.
+MAX_PENDING_SYNC: Final = 2048
 
 
 @dataclass(frozen=True)
@@ -147,9 +151,15 @@ class Node:
             else:
                 seq = self._next_seq("sync")
                 pending = self._sync_requests[peer]
+                # A reply may come as long as the exchange lives: requests are kept that long,
+                # not a fixed number (16 kept at 10 ms a request all expired before a 266 ms
+                # round trip's replies, and the clock never synced: no stage message left).
+                while pending:  # oldest first: a dict keeps the order they were sent in
+                    oldest = next(iter(pending))
+                    if now_ns - pending[oldest] <= SYNC_LIFESPAN_NS and len(pending) < MAX_PENDING_SYNC:
+                        break
+                    del pending[oldest]
                 pending[seq] = now_ns
-                if len(pending) > 16:  # replies that never came
-                    del pending[min(pending)]
                 self._outgoing.append((peer, SyncRequest(seq, now_ns)))
             fast = len(self.peer_clocks[peer].samples) < self.sync.fast_samples
             interval = self.sync.fast_interval_ms if fast else self.sync.interval_ms

@@ -71,6 +71,7 @@ import msgspec
 
 from wiremote.nodes.cuts import STAGE_MESSAGES
 from wiremote.nodes.messages import (
+    SYNC_LIFESPAN_NS,
     AppliedCommand,
     ModelledPose,
     Observation,
@@ -209,8 +210,8 @@ def carried_to(receiver: str) -> dict[str, frozenset[str]]:
 # How long a message stays useful (ns). Stage messages and status are superseded
 # every tick; a sync exchange stays valid for a couple of seconds.
 LIFESPAN_NS: Final = {name: 500_000_000 for name in STREAMS} | {
-    "sync_request": 2_000_000_000,
-    "sync_reply": 2_000_000_000,
+    "sync_request": SYNC_LIFESPAN_NS,
+    "sync_reply": SYNC_LIFESPAN_NS,
 }
 # How far a message may lead the receiver's estimate of the sender's clock (ns), the largest
 # sent_ns − now accepted on the stream: a time far ahead, once the newest, would make every
