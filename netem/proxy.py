@@ -59,6 +59,7 @@ import asyncio
 import bisect
 import contextlib
 import dataclasses
+import ipaddress
 import itertools
 import logging
 import os
@@ -244,6 +245,30 @@ class _RxSocket:
         if new > 0:
             self.drops_seen = total
             self.link.count_drop("socket_overflow", new)
+
+
+class ProxyLoopError(OSError):
+    """The upstream is the proxy's own listen socket: one datagram would loop it for ever."""
+
+
+def _is_own_listen(upstream: Sockaddr, bound: Sockaddr) -> bool:
+    """Whether datagrams sent to `upstream` reach the socket bound at `bound`."""
+    (up_host, up_port), (host, port) = upstream[:2], bound[:2]
+    if up_port != port:
+        return False
+    if up_host == host:
+        return True
+    if not ipaddress.ip_address(host).is_unspecified:
+        return False
+    # Bound to every address of the host: a loop if the upstream is one of them (then a
+    # socket can be bound to it).
+    family = socket.AF_INET6 if ":" in up_host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.bind((up_host, 0))
+    except OSError:
+        return False
+    return True
 
 
 # How many of a full table's mappings (the longest open) a new client's eviction looks at.
@@ -852,6 +877,13 @@ class UdpProxy:
         sock = _udp_socket(family)
         self.kernel_timestamps, self.kernel_drop_counter = enable_rx_options(sock)
         sock.bind(sockaddr)
+        if _is_own_listen(self._upstream_sockaddr, sock.getsockname()):
+            sock.close()
+            upstream = self.config.upstream
+            raise ProxyLoopError(
+                f"upstream {upstream.host}:{upstream.port} is this proxy's own listen address: "
+                "every datagram would come back to it, forever"
+            )
         self._listen_sock = sock
         self.scheduler.start()
         self._watch = ReadThread(
