@@ -3,9 +3,9 @@ from the robot's pose, not send it back to the path's start (step 4's progress i
 its first observation: wiremote.model.trajectory.refind_progress).
 
 The simulator has no restart of its own, so the test puts a stand-in where it builds the
-controller: the stand-in drops its node at DOWN_S (a killed process: no timers, every datagram
-to it lost) and at UP_S builds a fresh one, whose endpoint signs with a higher epoch, as the
-soak's `kind = "kill"` does to the service. The robot's command or sensing watchdog holds the
+controller: the stand-in drops its node at the kill (a killed process: no timers, every datagram
+to it lost) and DOWN_FOR_S later builds a fresh one, whose endpoint signs with a higher epoch, as
+the soak's `kind = "kill"` does to the service. The robot's command or sensing watchdog holds the
 wheels meanwhile; the peers take the new epoch once the old one has been silent 500 ms
 (wire/codec.py EPOCH_SILENCE_NS), which the 2 s down time (the default soak schedule's) leaves.
 """
@@ -174,8 +174,9 @@ def test_a_restarted_controller_resumes_from_the_robots_pose(monkeypatch, cut):
     requirement), nothing after the restart strays beyond 3× it (and 10 mm), and the robot goes on
     along the path at its pace. Before, at cuts 3-5 the new controller's step 4 started from the
     path's start: killed on the left lobe, the robot turned in place and cut across the lobe (p95
-    268 mm here, 248-261 in the soak); on the right lobe's first branch it drove back towards
-    the start along the path."""
+    268 mm here, 248-261 in the soak, and 918 mm of progress lost). Killed on the right lobe's
+    first branch, the start's own, the local walk caught up within a few periods (p95 10.3 mm):
+    that kill checks that re-finding keeps what was right."""
     base = baseline(run(monkeypatch, cut, None))
     for kill_s in KILLS_S:
         restarted = run(monkeypatch, cut, kill_s)
