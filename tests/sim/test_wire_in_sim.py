@@ -89,7 +89,10 @@ def test_on_a_600_ms_link_the_robot_refuses_the_stale_stage_messages_as_in_real_
     0.006, 1846 stale in 20 s); the simulator, which used to skip the check (progress 0.64, none
     stale), does the same."""
     summary = _run('links.controller_robot="delay 600ms"', duration_s=20.0)
-    assert summary["rejected"]["stale"] == 1850
+    # 1850 before sync requests waited their whole lifespan (52f4046): replies that came after
+    # the 16 newest requests had moved on were "unexpected" (376), now they are clock samples.
+    assert summary["rejected"]["stale"] == 1881
+    assert summary["rejected"].get("unexpected", 0) == 0
     assert summary["progress"]["ratio"] == pinned(0.055571326245098814)
     ordinary = _run('links.controller_robot="delay 100ms"', duration_s=20.0)
     assert ordinary["rejected"]["stale"] == 0 and ordinary["progress"]["ratio"] > 0.9
