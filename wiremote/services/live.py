@@ -32,12 +32,14 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from netem.proxy import Address
+from netem.proxy import Address, RateLimitedLog
+from netem.traces import one_line
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.runs import layout
@@ -49,6 +51,11 @@ from wiremote.topology import LINK_OF, LINKS, NODES
 
 PATH_EVERY_S = 2.0  # the reference path again, for a client that connected after the start
 TIME_EVERY_S = 0.02  # the server's clock is published at most this often
+# foxglove-sdk logs each bad message of a client (an invalid frame, an unknown channel) through
+# Python's logging under this name: a hostile client wrote 7,317 stderr lines in 12 s. They go
+# through CLIENT_LOG instead, rate-limited (netem's RateLimitedLog) and counted.
+SDK_LOGGER = "foxglove"
+CLIENT_LOG_KIND = "live view (foxglove-sdk)"
 
 
 def add_foxglove_option(parser) -> None:
@@ -61,6 +68,42 @@ def add_foxglove_option(parser) -> None:
         help="stream the run live to Foxglove over its WebSocket protocol, served at H:P "
         "(in Foxglove: Open connection, Foxglove WebSocket, ws://H:P); needs wiremote[foxglove]",
     )
+
+
+class _ClientLogLimit(logging.Handler):
+    """The SDK's log records, as at most RateLimitedLog's few (the first 5, then one in 1000),
+    each one line and cut short, on the `wiremote.live` logger; every one counted in `count`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.limited = RateLimitedLog(logging.getLogger("wiremote.live"))
+
+    @property
+    def count(self) -> int:
+        """How many records the SDK logged, shown or not."""
+        return self.limited.counts[CLIENT_LOG_KIND]
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = one_line(record.getMessage())
+        except Exception:  # a record whose arguments do not format is still counted
+            text = one_line(str(record.msg))
+        self.limited.warning(CLIENT_LOG_KIND, "%s", text[:200])
+
+
+_client_log: _ClientLogLimit | None = None
+
+
+def client_log() -> _ClientLogLimit:
+    """The one handler of the SDK's logger in this process, installed on first use: records stop
+    there (not propagated to the root logger, whose last-resort handler printed every one)."""
+    global _client_log
+    if _client_log is None:
+        _client_log = _ClientLogLimit()
+        sdk = logging.getLogger(SDK_LOGGER)
+        sdk.addHandler(_client_log)
+        sdk.propagate = False
+    return _client_log
 
 
 class LiveViewUnavailable(RuntimeError):
@@ -89,6 +132,8 @@ class LiveView:
 
         self.config = config
         self.origin_ns = origin_ns
+        self.client_log = client_log()  # before the server starts: none of its records escapes
+        self._logged_before = self.client_log.count  # the process's earlier views' records
         self.context = foxglove.Context()
         try:  # the SDK's own server on loopback; clients connect to the front, at `listen`
             self.server = foxglove.start_server(
@@ -193,9 +238,18 @@ class LiveView:
                 self.publish(ch.link_topic(link), ch.delay_message(sent, str(row["stream"]), delay_ms), sent)
 
     def close(self) -> None:
-        """Stop the front and the server."""
+        """Stop the front and the server; say how many records the SDK logged, if the rate limit
+        left some unshown."""
         self.front.close()
         self.server.stop()
+        log, logged = self.client_log, self.client_log.count - self._logged_before
+        if log.count > log.limited.first and logged:
+            logging.getLogger("wiremote.live").warning(
+                "live view: foxglove-sdk logged %d messages in all (the first %d shown, then one in %d)",
+                logged,
+                log.limited.first,
+                log.limited.every,
+            )
 
 
 def _event(kind: type, row: dict[str, Any]) -> Any:
