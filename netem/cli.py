@@ -17,8 +17,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from netem.argtypes import EXIT_USAGE, bounded_float, bounded_int, one_line_errors
-from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES
+from netem.argtypes import EXIT_USAGE, bounded_float, bounded_int, check_address, one_line_errors
+from netem.measure import MAX_PROBE_BYTES, MAX_RATE_HZ, MIN_PROBE_BYTES, MIN_RATE_HZ
 from netem.profile import ProfileError, parse_profile, propagation
 from netem.proxy import MAX_UDP_PAYLOAD_BYTES, Address, ProxyConfig, UdpProxy
 from netem.scheduler import DEFAULT_SPIN_NS
@@ -82,6 +82,7 @@ profile examples: "delay 20ms", "delay 20ms 5ms order fifo", "delay 10ms loss 1%
 
 def _address(text: str) -> Address:
     try:
+        check_address(text)
         return Address.parse(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
@@ -281,10 +282,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     measure.add_argument("--peer", type=_address, required=True, metavar="H:P")
     measure.add_argument(
         "--rate",
-        type=bounded_float(0.0, MAX_RATE_HZ),
+        type=bounded_float(MIN_RATE_HZ, MAX_RATE_HZ, low_open=False),
         default=100.0,
         metavar="HZ",
-        help="probes per second (default 100)",
+        help=f"probes per second, {MIN_RATE_HZ:g} to {MAX_RATE_HZ} (default 100)",
     )
     measure.add_argument(
         "--duration",

@@ -40,6 +40,7 @@ MAGIC = b"WMP1"
 MIN_PROBE_BYTES = PROBE.size
 MAX_PROBE_BYTES = 65507
 MAX_RATE_HZ = 100_000
+MIN_RATE_HZ = 0.001  # a probe every 1000 s; a rate near 0 would make the period overflow (1e-320 Hz)
 
 
 @dataclass(frozen=True)
@@ -53,8 +54,8 @@ class MeasureConfig:
     wait_s: float = 1.0  # how long to wait for late echoes after the last probe
 
     def __post_init__(self) -> None:
-        if not 0 < self.rate_hz <= MAX_RATE_HZ:
-            raise ValueError(f"rate must be in (0, {MAX_RATE_HZ}] Hz")
+        if not MIN_RATE_HZ <= self.rate_hz <= MAX_RATE_HZ:
+            raise ValueError(f"rate must be in [{MIN_RATE_HZ}, {MAX_RATE_HZ}] Hz")
         if not 0 < self.duration_s <= 86400:
             raise ValueError("duration must be in (0, 86400] s")
         if not MIN_PROBE_BYTES <= self.size_bytes <= MAX_PROBE_BYTES:

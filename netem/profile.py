@@ -311,13 +311,21 @@ def _resolve(path: str, base_dir: str | None) -> str:
     return path
 
 
-def _check_file(token: str, path: str, interval_ms: float | None = None) -> None:
+def _check_file(
+    token: str, path: str, interval_ms: float | None = None, scale: float = 1.0, offset_ms: float = 0.0
+) -> None:
+    """The file at `path` is a delay series, whose delays scaled and offset stay within MAX_TIME_MS."""
     from netem.traces import TraceError, load_delay_series
 
     try:
-        load_delay_series(path, interval_ms)
+        series = load_delay_series(path, interval_ms)
     except TraceError as err:
         raise ProfileFileError(token, str(err)) from None
+    if (
+        series.delay_ms.size
+        and not abs(float(abs(series.delay_ms).max()) * scale) + abs(offset_ms) <= MAX_TIME_MS
+    ):
+        raise ProfileError(token, "its delays, scaled and offset, go beyond 1 hour (3600s)")
 
 
 def parse_profile(text: str, base_dir: str | None = None) -> Profile:
@@ -562,7 +570,7 @@ def _parse_trace(w: _Words, word: str, base_dir: str | None) -> Trace:
             if interval <= 0:
                 raise ProfileError(value, "interval must be positive")
             trace = replace(trace, interval_ms=interval)
-    _check_file(path_token, trace.path, trace.interval_ms)
+    _check_file(path_token, trace.path, trace.interval_ms, trace.scale, trace.offset_ms)
     return trace
 
 
@@ -586,7 +594,7 @@ def _parse_service(w: _Words, word: str, base_dir: str | None) -> Service:
             if scale <= 0:
                 raise ProfileError(value, "scale must be positive")
             service = replace(service, scale=scale)
-        _check_file(path_token, path)
+        _check_file(path_token, path, scale=service.scale)
         return service
     raise ProfileError(kind_token, "service takes exp MEAN, const MEAN or trace FILE")
 

@@ -38,6 +38,11 @@ from numpy.typing import NDArray
 
 # The largest file netem reads (a trace of a day at 1 kHz is about 20 MiB).
 MAX_INPUT_BYTES = 64 << 20
+# The largest delay of a series is a profile's largest time (netem.profile.MAX_TIME_MS, an hour,
+# not imported: profile imports this module; a 1e300 ms delay overflowed the nanosecond clock),
+# and the longest series a year of samples.
+MAX_DELAY_MS = 3_600_000.0
+MAX_SPAN_S = 366 * 86_400.0
 
 
 # Every character str.splitlines() breaks a line at (and NUL): a message holding a user's text
@@ -136,7 +141,7 @@ class DelaySeries:
 
 _PING_TIME = re.compile(r"time[=<]\s*([0-9.]+)\s*ms")
 _PING_STAMP = re.compile(r"^\[([0-9.]+)\]")
-_PING_SEQ = re.compile(r"icmp_seq=(\d+)")
+_PING_SEQ = re.compile(r"icmp_seq=(\d+)", re.ASCII)  # ASCII digits only: int() also reads ٣
 _SPLIT = re.compile(r"[,;\s]+")
 
 # By (absolute path, interval), the version read (size, mtime) beside it: a file changed on disk
@@ -191,9 +196,16 @@ def parse_delay_series(text: str, interval_ms: float | None = None, source: str 
         raise TraceError(f"{source}: no samples")
     if not np.all(np.isfinite(d)) or not np.all(np.isfinite(t)):
         raise TraceError(f"{source}: non-finite values")
+    worst = int(np.argmax(np.abs(d)))
+    if abs(d[worst]) > MAX_DELAY_MS:
+        raise TraceError(
+            f"{source}: a delay of {d[worst]:g} ms, over the bound of {MAX_DELAY_MS:g} ms (an hour)"
+        )
     order = np.argsort(t, kind="stable")
     t, d = t[order], d[order]
     t = t - t[0]
+    if t[-1] > MAX_SPAN_S:
+        raise TraceError(f"{source}: samples over {t[-1]:g} s, over the bound of {MAX_SPAN_S:g} s (a year)")
     if t.size > 1:
         step = float(np.median(np.diff(t)))
         duration = float(t[-1]) + (step if step > 0 else 1e-3)
@@ -207,13 +219,22 @@ def _parse_json_lines(lines: list[str], source: str) -> tuple[np.ndarray, np.nda
     for n, line in enumerate(lines, 1):
         try:
             record = json.loads(line)
-            sent.append(int(record["payload"]["src_timestamp_ns"]))
-            received.append(int(record["timestamp"]))
-        except (ValueError, KeyError, TypeError):
+            sent.append(_ns(record["payload"]["src_timestamp_ns"]))
+            received.append(_ns(record["timestamp"]))
+        except (ValueError, KeyError, TypeError, RecursionError):
             raise TraceError(f"{source}:{n}: expected timestamp and payload.src_timestamp_ns") from None
     sent_ns = np.array(sent, dtype=np.int64)
     owd_ms = (np.array(received, dtype=np.int64) - sent_ns) / 1e6
     return (sent_ns - sent_ns.min()) / 1e9, owd_ms
+
+
+def _ns(value: object) -> int:
+    """A timestamp in ns: a JSON integer (or a string of ASCII digits) within int64."""
+    if isinstance(value, str) and value.isascii() and value.strip().lstrip("-").isdigit():
+        value = int(value)
+    if type(value) is not int or not -(2**63) <= value < 2**63:
+        raise ValueError(value)
+    return value
 
 
 def _parse_ping(lines: list[str], interval_ms: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -235,12 +256,26 @@ def _parse_ping(lines: list[str], interval_ms: float | None) -> tuple[np.ndarray
     return np.array(times, dtype=float), np.array(delays, dtype=float)
 
 
+# A decimal number of ASCII digits: float() also reads `١٢`, full-width digits and `1_0`.
+_DECIMAL = re.compile(
+    r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE
+)
+
+
+def _number(text: str) -> float:
+    if not _DECIMAL.fullmatch(text):
+        raise ValueError(text)
+    return float(text)
+
+
 def _parse_columns(lines: list[str], interval_ms: float | None, source: str) -> tuple[np.ndarray, np.ndarray]:
     rows: list[list[float]] = []
     for n, line in enumerate(lines, 1):
+        if any(c.isdigit() and not c.isascii() for c in line):  # not a header: a number, misread
+            raise TraceError(f"{source}:{n}: a digit that is not ASCII in {line[:80]!r}")
         fields = [f for f in _SPLIT.split(line) if f]
         try:
-            values = [float(f) for f in fields]
+            values = [_number(f) for f in fields]
         except ValueError:
             if not rows:
                 continue  # header

@@ -125,3 +125,49 @@ def test_a_good_file_still_loads(tmp_path):
     path = tmp_path / "ok.csv"
     path.write_text("t_s,delay_ms\n0,5\n0.01,6\n")
     assert parse_profile(f"trace {path}").trace.path == str(path)
+
+
+# -- values no link can have ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("t_s,delay_ms\n0,1e300\n0.01,5\n", "a delay of 1e+300 ms"),  # overflowed the ns clock
+        ("1e300\n5\n", "a delay of 1e+300 ms"),
+        ("0,5\n1e300,5\n", "over the bound of"),  # a replay period of 1e300 s
+        ("t_s,delay_ms\n0,١٢\n0.01,5\n", "not ASCII"),  # float() reads ١٢ as 12
+        ("0,5\n0.01,1_0\n", "not a number"),
+        (
+            '{"timestamp": 1, "payload": {"src_timestamp_ns": 99999999999999999999999}}\n',
+            "expected timestamp",
+        ),
+    ],
+)
+def test_a_trace_of_absurd_delays_is_one_line_naming_it(tmp_path, text, words):
+    path = tmp_path / "trace.csv"
+    path.write_text(text)
+    for profile in _profiles(str(path)):
+        with pytest.raises(ProfileError) as caught:
+            parse_profile(profile)
+        message = str(caught.value)
+        assert words in message and str(path) in message and "\n" not in message, message
+
+
+def test_a_trace_scaled_beyond_an_hour_is_refused(tmp_path):
+    path = tmp_path / "trace.csv"
+    path.write_text("5\n7\n")
+    for profile in (
+        f"trace {path} scale 1e12",
+        f"service trace {path} scale 1e12",
+        f"trace {path} offset 3600s",
+    ):
+        with pytest.raises(ProfileError, match="beyond 1 hour"):
+            parse_profile(profile)
+    assert parse_profile(f"trace {path} scale 2").trace is not None
+
+
+def test_the_trace_bound_is_the_profiles():
+    from netem.profile import MAX_TIME_MS
+
+    assert traces.MAX_DELAY_MS == MAX_TIME_MS

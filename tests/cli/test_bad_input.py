@@ -20,6 +20,8 @@ from pathlib import Path
 
 import pytest
 
+from netem.cli import proxy_main
+from wiremote.cli.args import MAX_JOBS
 from wiremote.cli.main import build_parser, main
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
@@ -71,6 +73,18 @@ TRAJECTORIES = {
     "short_row": "0,0\n5\n",
     "long": "".join(f"{(i % 2) * 90000},{i * 10}\n" for i in range(40)),
 }
+# Delay traces for a link profile's `trace FILE` ({trace.NAME}) and config files ({toml.NAME}).
+TRACES = {
+    "huge_delay": "t_s,delay_ms\n0,1e300\n0.01,5\n",
+    "huge_delays": "1e300\n5\n",
+    "huge_span": "0,5\n1e300,5\n",
+    "arabic": "t_s,delay_ms\n0,١٢\n0.01,5\n",
+}
+TOMLS = {"digits": f"seed = {'9' * 5000}\n", "big_int": f"seed = {'9' * 400}\n"}
+N400 = "9" * 400  # an integer beyond float's range: OverflowError
+N5000 = "9" * 5000  # beyond Python's digit limit for int(): ValueError
+HOST5000 = "a" * 5000  # a host name the resolver cannot encode: UnicodeError
+ARABIC_PORT = "127.0.0.1:٣٣"  # str.isdigit() takes it, int() reads 33
 BAD: list[tuple[list[str], str]] = [
     # -- numbers of the command line ------------------------------------------------------------
     ([*SIM, "--seed", "-1"], "--seed"),
@@ -124,9 +138,31 @@ BAD: list[tuple[list[str], str]] = [
     (["robot", *LISTEN, "--seed", "nan"], "--seed"),
     (["link", "controller_robot", *LISTEN, "--upstream", "127.0.0.1:70000"], "--upstream"),
     (["link", "controller_robot", *LISTEN, "--upstream", "127.0.0.1:9", "--duration", "inf"], "--duration"),
+    (["sim", "--duration", "1e-320"], "--duration"),  # a subnormal: its inverse overflows
+    (["measure", "--peer", "127.0.0.1:9", "--rate", "1e-320"], "--rate"),
+    (["measure", "--peer", "127.0.0.1:9", "--rate", "1e-300"], "--rate"),
+    (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--jobs", str(MAX_JOBS + 1)], "--jobs"),
+    (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--jobs", "1024"], "--jobs"),
+    (["map", "--out", "{dir}/m", "--jobs", str(MAX_JOBS + 1)], "--jobs"),
+    ([*SIM, "--seed", N5000], "--seed"),
+    (["sim", "--duration", N5000], "--duration"),
+    # -- addresses ---------------------------------------------------------------------------------
+    (["proxy", "--listen", f"{HOST5000}:1", "--upstream", "127.0.0.1:9"], "--listen"),
+    (["proxy", "--listen", "127.0.0.1:0", "--upstream", f"{HOST5000}:9"], "--upstream"),
+    (["proxy", "--listen", "127.0.0.1:0", "--upstream", "a..b:9"], "--upstream"),
+    (["proxy", "--listen", ARABIC_PORT, "--upstream", "127.0.0.1:9"], "--listen"),
+    (["proxy", "--listen", "127.0.0.1:0", "--upstream", ARABIC_PORT], "--upstream"),
+    (["measure", "--peer", ARABIC_PORT, "--duration", "0.1", "--wait", "0"], "--peer"),
+    (["echo", "--listen", ARABIC_PORT], "--listen"),
+    (["camera", "--listen", ARABIC_PORT, "--insecure"], "--listen"),
+    (["robot", "--listen", f"{HOST5000}:0", "--insecure"], "--listen"),
+    (["link", "controller_robot", *LISTEN, "--upstream", ARABIC_PORT, "--duration", "1"], "--upstream"),
+    (["link", "controller_robot", *LISTEN, "--upstream", f"{HOST5000}:9", "--duration", "1"], "--upstream"),
+    (["run", "--duration", "5", "--foxglove", ARABIC_PORT], "--foxglove"),
     (["bogus"], "invalid choice"),
     (["sim", "--no-such-flag"], "unrecognized"),
     # -- --out naming a file (or under one) ------------------------------------------------------
+    ([*SIM, "--out", ""], "--out"),
     ([*SIM, "--out", "{file}"], "not a directory"),
     ([*SIM, "--out", "{file}/sub"], "not a directory"),
     (["run", "--duration", "1", "--out", "{file}"], "not a directory"),
@@ -149,6 +185,8 @@ BAD: list[tuple[list[str], str]] = [
     ([*SIM, "--config", "{empty}"], "empty"),
     ([*SIM, "--config", "{garbage}"], "not valid TOML"),
     ([*SIM, "--config", "{big}"], "limit"),
+    ([*SIM, "--config", "{toml.digits}"], "over 4300 digits"),
+    ([*SIM, "--config", "{toml.big_int}"], "seed"),
     (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--config", "/dev/zero"], "a device"),
     (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--config", "{binary}"], "binary"),
     (["report", "{run}", "--config", "{binary}"], "binary"),
@@ -167,6 +205,28 @@ BAD: list[tuple[list[str], str]] = [
             "trajectory.file",
         )
         for name in TRAJECTORIES
+    ),
+    # -- delay traces of a link profile ----------------------------------------------------------
+    *(
+        ([*SIM, "--set", f"links.controller_robot=trace {{trace.{name}}}"], "links.controller_robot")
+        for name in TRACES
+    ),
+    ([*SIM, "--set", "links.controller_robot=service trace {trace.huge_delay}"], "over the bound"),
+    (
+        [*SIM, "--set", "links.controller_robot=delay 5ms 1ms distribution empirical {trace.huge_delay}"],
+        "1e+300",
+    ),
+    (
+        [
+            "proxy",
+            "--listen",
+            "127.0.0.1:0",
+            "--upstream",
+            "127.0.0.1:9",
+            "--netem",
+            "trace {trace.huge_delay}",
+        ],
+        "1e+300",
     ),
     # -- key files -------------------------------------------------------------------------------
     (["camera", *LISTEN, "--key-file", "{missing}"], "cannot read"),
@@ -214,6 +274,20 @@ BAD: list[tuple[list[str], str]] = [
     (["report", "{run:config.toml=binary}", "--no-plots"], "config.toml"),
     (["report", "{run:config.toml=garbage}", "--no-plots"], "config.toml"),
     (["report", "{run:config.toml=empty}", "--no-plots"], "config.toml"),
+    (["report", "{run:result.json=deep}", "--no-plots"], "result.json: JSON nested too deeply"),
+    (["report", "{run:run.json=deep}", "--no-plots", "--recompute"], "run.json: JSON nested too deeply"),
+    (["report", "{run:run.json=go_text}", "--no-plots", "--recompute"], "run.json: go_ns"),
+    (["report", "{run:run.json=go_huge}", "--no-plots", "--recompute"], "run.json: go_ns"),
+    (["report", "{run:run.json=go_float}", "--no-plots", "--recompute"], "run.json: go_ns"),
+    (["report", "{run:run.json=end_list}", "--no-plots", "--recompute"], "run.json: end_ns"),
+    (["report", "{run:run.json=wall_text}", "--no-plots", "--recompute"], "run.json: wall_s"),
+    (["report", "{run:run.json=mode_int}", "--no-plots", "--recompute"], "run.json: mode"),
+    *(
+        (["report", f"{{run:ground_truth.csv={how}}}", "--no-plots", "--recompute"], "ground_truth.csv: line")
+        for how in ("x_nan", "x_inf", "x_1e308", "t_nan", "t_inf", "t_digits", "x_arabic", "reversed")
+    ),
+    (["report", "{run:ground_truth.csv=reversed}", "--no-plots", "--recompute"], "times must increase"),
+    (["report", "{run:ground_truth.csv=big200}", "--no-plots", "--recompute"], "limit"),
     # -- corrupt sweep directories ---------------------------------------------------------------
     (["report", "{sweep:results.csv=binary}", "--no-plots"], "results.csv"),
     (["report", "{sweep:results.csv=empty}", "--no-plots"], "results.csv"),
@@ -222,6 +296,11 @@ BAD: list[tuple[list[str], str]] = [
     (["report", "{sweep:sweep.json=garbage}", "--no-plots"], "sweep.json"),
     (["report", "{sweep:sweep.json=list}", "--no-plots"], "sweep.json"),
     (["report", "{sweep:sweep.json=grid5}", "--no-plots"], "sweep.json"),
+    (["report", "{sweep:sweep.json=deep}", "--no-plots"], "sweep.json: JSON nested too deeply"),
+    (["report", "{sweep:sweep.json=grid_lists}", "--no-plots"], "sweep.json: 'grid'"),
+    (["report", "{sweep:sweep.json=grid_ints}"], "sweep.json: 'grid'"),
+    (["report", "{sweep:sweep.json=base_list}", "--no-plots"], "sweep.json: 'base'"),
+    (["report", "{sweep:sweep.json=repeats_bool}", "--no-plots"], "sweep.json: 'repeats'"),
     (["report", "{sweep}", "--metric", "bogus", "--no-plots"], "--metric bogus"),
     (["report", "{sweep}", "--x", "bogus"], "--x bogus"),
     (["sweep", "--grid", "camera.fps=30", "--out", "{dir}/s", "--scheduler", "xx:://"], "--scheduler"),
@@ -230,6 +309,9 @@ BAD: list[tuple[list[str], str]] = [
     ([*RESUME, "{sweep:sweep.json=garbage}"], "sweep.json"),
     ([*RESUME, "{sweep:sweep.json=list}"], "sweep.json"),
     ([*RESUME, "{sweep:sweep.json=grid5}"], "sweep.json"),
+    ([*RESUME, "{sweep:sweep.json=no_base}"], "sweep.json: no 'base'"),
+    ([*RESUME, "{sweep:sweep.json=grid_lists}"], "sweep.json: 'grid'"),
+    ([*RESUME, "{sweep:sweep.json=deep}"], "sweep.json: JSON nested too deeply"),
     # A misspelt metric, on resuming: the table's columns say it at once (a new sweep: below).
     ([*RESUME, "{sweep}", "--metric", "deviation_mm.rsm"], "did you mean deviation_mm.rms"),
     # -- --set and --grid values ---------------------------------------------------------------------
@@ -243,6 +325,14 @@ BAD: list[tuple[list[str], str]] = [
     (["sim", "--set", "duration_s=nan"], "duration_s"),
     (["sim", "--set", "duration_s=inf"], "duration_s"),
     (["sim", "--set", "duration_s=1e400"], "duration_s"),
+    ([*SIM, "--set", f"seed={N400}"], "seed"),
+    ([*SIM, "--set", f"seed=-{N400}"], "seed"),
+    ([*SIM, "--set", f"warmup_s={N400}"], "warmup_s"),
+    ([*SIM, "--set", f"warmup_s={N5000}"], "warmup_s"),
+    ([*SIM, "--set", f"camera.fps=[{N5000}]"], "camera.fps"),
+    ([*SIM, "--set", f"slip.edges_mm_s=[{N400}]"], "slip.edges_mm_s"),
+    (["sweep", "--grid", f"camera.fps=[{N5000}]", "--out", "{dir}/s"], "camera.fps"),
+    (["sweep", "--grid", f"camera.fps=30,{N400}", "--out", "{dir}/s"], "camera.fps"),
     ([*SIM, "--set", "seed=-1"], "seed"),
     ([*SIM, "--set", "seed=true"], "seed"),
     (
@@ -297,6 +387,12 @@ def _make_files(root: Path) -> dict[str, str]:
     for name, text in TRAJECTORIES.items():
         (root / f"path-{name}.csv").write_text(text)
         out[f"csv.{name}"] = str(root / f"path-{name}.csv")
+    for name, text in TRACES.items():
+        (root / f"trace-{name}.csv").write_text(text)
+        out[f"trace.{name}"] = str(root / f"trace-{name}.csv")
+    for name, text in TOMLS.items():
+        (root / f"config-{name}.toml").write_text(text)
+        out[f"toml.{name}"] = str(root / f"config-{name}.toml")
     return out
 
 
@@ -323,7 +419,52 @@ CORRUPTIONS = {
     "object": lambda p: p.write_text('{"deviation_mm": 3}\n'),
     "grid5": lambda p: p.write_text('{"grid": 5}\n'),
     "fifo": lambda p: (p.unlink(missing_ok=True), os.mkfifo(p)),
+    "deep": lambda p: p.write_text("[" * 100_000 + "]" * 100_000),  # RecursionError in json
+    "go_text": lambda p: _facts(p, go_ns="x"),
+    "go_huge": lambda p: _facts(p, go_ns=10**30),  # beyond int64
+    "go_float": lambda p: _facts(p, go_ns=1e300),
+    "end_list": lambda p: _facts(p, end_ns=[1]),
+    "wall_text": lambda p: _facts(p, wall_s="x"),
+    "mode_int": lambda p: _facts(p, mode=5),
+    "x_nan": lambda p: _truth_cell(p, "x_mm", "nan"),
+    "x_inf": lambda p: _truth_cell(p, "x_mm", "inf"),
+    "x_1e308": lambda p: _truth_cell(p, "x_mm", "1e308"),
+    "x_arabic": lambda p: _truth_cell(p, "x_mm", "١٢"),
+    "t_nan": lambda p: _truth_cell(p, "t_s", "nan"),
+    "t_inf": lambda p: _truth_cell(p, "t_s", "inf"),
+    "t_digits": lambda p: _truth_cell(p, "t_s", "9" * 5000),
+    "reversed": lambda p: _reverse_rows(p),  # reported a progress of -806 mm
+    "big200": lambda p: os.truncate(p, 200 << 20),  # sparse: over the table limit, no disk used
+    "no_base": lambda p: _meta(p, lambda m: m.pop("base")),  # KeyError on resuming
+    "base_list": lambda p: _meta(p, lambda m: m.update(base=[1])),
+    "grid_lists": lambda p: _meta(p, lambda m: m.update(grid={"camera.fps": [[1], {"a": 2}]})),  # TypeError
+    "grid_ints": lambda p: _meta(p, lambda m: m.update(grid={"camera.fps": [30, 40]})),
+    "repeats_bool": lambda p: _meta(p, lambda m: m.update(repeats=True)),
 }
+
+
+def _facts(path: Path, **facts) -> None:
+    path.write_text(json.dumps({**json.loads(path.read_text()), **facts}))
+
+
+def _meta(path: Path, change) -> None:
+    meta = json.loads(path.read_text())
+    change(meta)
+    path.write_text(json.dumps(meta))
+
+
+def _truth_cell(path: Path, column: str, value: str, row: int = 5) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[header.index(column)] = value
+    lines[row] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _reverse_rows(path: Path) -> None:
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0], *reversed(lines[1:])]) + "\n")
 
 
 def _corrupt(source: Path, target: Path, spec: str) -> str:
@@ -390,6 +531,41 @@ def test_bad_input_is_one_line_and_exit_2(args, fragment, tmp_path, pristine, mo
     capsys.readouterr()
     try:
         code = main(argv)
+    except SystemExit as e:
+        code = e.code
+    out, err = capsys.readouterr()
+    _one_line(code, err, fragment)
+    assert out == ""
+
+
+# `python -m netem`, the proxy alone: the same addresses and numbers, the same one line.
+NETEM_BAD = [
+    (["--listen", f"{HOST5000}:1", "--upstream", "127.0.0.1:9"], "--listen"),
+    (["--listen", "127.0.0.1:0", "--upstream", f"{HOST5000}:9"], "--upstream"),
+    (["--listen", ARABIC_PORT, "--upstream", "127.0.0.1:9"], "--listen"),
+    (["--listen", "127.0.0.1:0", "--upstream", ARABIC_PORT], "--upstream"),
+    (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", "--control", ARABIC_PORT], "--control"),
+    (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", "--seed", N5000], "--seed"),
+    (
+        ["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", "--netem", "trace {trace.huge_delay}"],
+        "1e+300",
+    ),
+    (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:9", "--netem", "trace {trace.arabic}"], "ASCII"),
+]
+
+
+@pytest.mark.parametrize("args, fragment", NETEM_BAD, ids=_ids(NETEM_BAD))
+def test_python_m_netem_bad_input_is_one_line_and_exit_2(args, fragment, tmp_path, monkeypatch, capsys):
+    files = _make_files(tmp_path)
+    argv = [a.replace("{trace.huge_delay}", files["trace.huge_delay"]) for a in args]
+    argv = [a.replace("{trace.arabic}", files["trace.arabic"]) for a in argv]
+
+    def must_not_start(*a, **k):
+        raise AssertionError("the proxy started")
+
+    monkeypatch.setattr("netem.cli.run_loop", must_not_start)
+    try:
+        code = proxy_main(argv)
     except SystemExit as e:
         code = e.code
     out, err = capsys.readouterr()

@@ -2,6 +2,7 @@
 error line, datagrams matched by (stream, seq), and node clocks turned into true time."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -133,7 +134,48 @@ def realtime_dir(tmp_path):
     truth = [(GO_NS + k * 10_000_000, rob(GO_NS + k * 10_000_000), *[0.0] * 7, 1000) for k in range(-2, 5)]
     _write(d / layout.GROUND_TRUTH, layout.REALTIME_TRUTH_COLUMNS, truth)
     _write(d / "robot.Tick.csv", ev.Tick._fields, [(rob(GO_NS + 10_000_000), 1234, 0.0, 0.0)])
+    # The nodes sent and received nothing else: their stats say so (a service creates a log at
+    # its first row, so these logs were never made).
+    stats = {"camera": (0, 0), "controller": (0, 3), "robot": (3, 0)}
+    for node, (accepted, sent) in stats.items():
+        (d / layout.stats_file(node)).write_text(json.dumps({"accepted": accepted, "counts": {"sent": sent}}))
     return d
+
+
+def test_a_missing_datagram_log_is_missing_not_a_total_loss(realtime_dir):
+    # Read as empty, a missing robot.rx.csv made every stage message lost: "100% loss", exit 0.
+    (realtime_dir / "robot.rx.csv").unlink()
+    with pytest.raises(RunDirectoryError, match=r"robot\.rx\.csv: missing.*its stats count 3"):
+        read_run(realtime_dir)
+    (realtime_dir / layout.stats_file("robot")).unlink()
+    with pytest.raises(RunDirectoryError, match=r"robot\.(rx|tx)\.csv: missing.*no robot\.stats\.json"):
+        read_run(realtime_dir)
+    # One whose stats say it received nothing is an empty log: its link's datagrams are lost.
+    (realtime_dir / layout.stats_file("robot")).write_text('{"accepted": 0, "counts": {}}')
+    assert read_run(realtime_dir).links["controller_robot"].lost.sum() == 3
+
+
+def _no_more_than_1_gib():
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+
+
+@pytest.mark.parametrize("how, words", [("fifo", "a FIFO"), ("dev_zero", "a device")])
+def test_a_stats_file_that_is_no_regular_file_is_one_line_at_once(realtime_dir, how, words):
+    # Read unbounded, a FIFO hung report --recompute and /dev/zero read 2.7 GB (MemoryError): in a
+    # subprocess bounded in time and memory.
+    path = realtime_dir / layout.stats_file("robot")
+    path.unlink()
+    if how == "fifo":
+        os.mkfifo(path)
+    else:
+        path.symlink_to("/dev/zero")
+    argv = [sys.executable, "-m", "wiremote.cli", "report", str(realtime_dir), "--recompute", "--no-plots"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60, preexec_fn=_no_more_than_1_gib)
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2 and len(lines) == 1, done.stderr[-2000:]
+    assert str(path) in lines[0] and words in lines[0] and "Traceback" not in done.stderr
 
 
 def test_datagrams_are_matched_by_stream_and_seq_in_true_time(realtime_dir):

@@ -137,7 +137,7 @@ def _read(file: Path | None) -> float | None:
         return None
     try:
         value = json.loads(file.read_text())["distance_mm"]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):  # a cache: recomputed
         return None
     return float(value) if isinstance(value, int | float) else None
 

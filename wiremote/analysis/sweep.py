@@ -47,6 +47,7 @@ from wiremote.analysis.metrics import FLAG_MARK, PROGRESS_FLAG_RATIO
 from wiremote.config.resolution import resolve
 from wiremote.config.schema import _toml_value, parse_override, read_toml
 from wiremote.runs import layout
+from wiremote.runs.reader import RunDirectoryError, check_sweep_meta
 from wiremote.runs.writer import json_text
 
 __all__ = [
@@ -86,7 +87,9 @@ PROGRESS_RATIO = "progress.ratio"
 MAX_REPEATS = 10_000
 MAX_RUNS = 100_000
 DASK_CONNECT_TIMEOUT_S = 10.0
-MAX_RESULTS_BYTES = 1 << 30  # results.csv and sweep.json: 100 000 rows of a few kB each fit
+# results.csv and sweep.json: MAX_RUNS rows of 2.5 kB (a row is about 1.6 kB) fit. Held as text
+# cells, about ten times the file in memory, so no larger: 1 GiB would have taken 10 GB.
+MAX_RESULTS_BYTES = 256 << 20
 
 
 class SweepError(ValueError):
@@ -114,8 +117,8 @@ def parse_grid(item: str) -> tuple[str, list]:
     if raw.startswith("["):
         try:
             values = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            values = None  # e.g. [1,2],[3,4]: fall back to comma splitting below
+        except ValueError:  # TOMLDecodeError, or an integer beyond Python's digit limit
+            values = None  # e.g. [1,2],[3,4]: fall back to comma splitting below (which says why)
     if values is None:
         values = [parse_override(f"{key}={part.strip()}")[1] for part in _split_top_level(raw)]
     if not values or any(v == "" for v in values):
@@ -401,17 +404,18 @@ def _read_meta(path: Path) -> dict:
         meta = json.loads(read_bounded_text(str(path), MAX_RESULTS_BYTES))
     except InputFileError as e:
         raise SweepError(str(e)) from None
-    except ValueError as e:  # JSONDecodeError
+    except ValueError as e:  # JSONDecodeError, or a number beyond Python's digit limit
         raise SweepError(f"{path}: not JSON ({e})") from None
-    grid = meta.get("grid", {}) if isinstance(meta, dict) else None
-    if (
-        not isinstance(meta, dict)
-        or not isinstance(meta.get("base", {}), dict)
-        or not isinstance(grid, dict)
-        or not all(isinstance(v, list) for v in grid.values())
-        or not isinstance(meta.get("repeats", 0), int)
-    ):
+    except RecursionError:
+        raise SweepError(f"{path}: JSON nested too deeply, not a sweep's metadata") from None
+    if not isinstance(meta, dict):
         raise SweepError(f"{path}: not a sweep's metadata (base, grid, repeats, paired)")
+    try:
+        # resuming compares the base and hashes the grid's values: a missing base raised KeyError,
+        # a list among the values TypeError
+        check_sweep_meta(path, meta, require_base=True)
+    except RunDirectoryError as e:
+        raise SweepError(str(e)) from None
     return meta
 
 

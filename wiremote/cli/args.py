@@ -27,7 +27,10 @@ __all__ = [
     "out_dir",
 ]
 
-MAX_JOBS = 1024  # parallel processes of a sweep: far beyond any machine's cores
+# Parallel worker processes of a sweep or map: four per CPU at most. Each is a whole interpreter,
+# so more than the cores can run costs memory and gains nothing (--jobs 1024 forked 1024).
+MAX_JOBS_PER_CPU = 4
+MAX_JOBS = MAX_JOBS_PER_CPU * (os.cpu_count() or 1)
 MAX_SPIN_US = 1_000_000  # a robot tick's busy-wait: at most its longest period (robot.tick_ms ≤ 1 s)
 
 SEED = bounded_int(0, INT64_MAX)  # as the `seed` key

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from wiremote.analysis.sweep import DEFAULT_METRICS, RESULTS, SweepError, format_cells, parse_grid, run_sweep
-from wiremote.cli.args import DURATION_S, JOBS, REPEATS, SEED, out_dir
+from wiremote.cli.args import DURATION_S, JOBS, MAX_JOBS, MAX_JOBS_PER_CPU, REPEATS, SEED, out_dir
 from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.writer import json_text
 
@@ -27,7 +27,13 @@ def add_batch_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--duration", type=DURATION_S, metavar="SECONDS", help="length of each run (default the config's)"
     )
-    p.add_argument("--jobs", type=JOBS, metavar="J", help="parallel processes (default: one per CPU)")
+    p.add_argument(
+        "--jobs",
+        type=JOBS,
+        metavar="J",
+        help=f"parallel processes (default: one per CPU; at most {MAX_JOBS_PER_CPU} per CPU, "
+        f"{MAX_JOBS} here)",
+    )
     p.add_argument(
         "--scheduler",
         metavar="ADDRESS",

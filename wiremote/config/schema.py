@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import sys
 import tomllib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -65,6 +66,17 @@ def _bound_text(x: float) -> str:
     return str(int(x)) if math.isfinite(x) and float(x).is_integer() and abs(x) < 1e19 else f"{x:g}"
 
 
+# Integers above this are out of every key's range; comparing them as floats would overflow.
+_MAX_EXACT_INT = 2**64
+
+
+def _shown_number(value: Any) -> str:
+    """A value for an error message, one of hundreds of digits named by its size instead."""
+    if isinstance(value, int) and abs(value) > _MAX_EXACT_INT:
+        return f"{'a negative' if value < 0 else 'an'} integer of {value.bit_length()} bits"
+    return repr(value)
+
+
 def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = False, integer: bool = False):
     """A checker of a finite number in [low, high] (`(low, high]` with low_open), optionally an integer.
 
@@ -78,10 +90,16 @@ def number(low: float = -math.inf, high: float = math.inf, *, low_open: bool = F
     def check(value):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"expected {'an integer' if integer else 'a number'}, got {value!r}")
+        shown = _shown_number(value)
+        if isinstance(value, int) and abs(value) > _MAX_EXACT_INT:
+            # beyond float's range (OverflowError) and any bound a key has: out of range, said so
+            raise ValueError(f"expected {'an integer' if integer else 'a number'} {bound}, got {shown}")
         if integer and not float(value).is_integer():
-            raise ValueError(f"expected an integer, got {value!r}")
+            raise ValueError(f"expected an integer, got {shown}")
         if not math.isfinite(value) or value < low or value > high or (low_open and value == low):
-            raise ValueError(f"expected {'an integer' if integer else 'a number'} {bound}, got {value!r}")
+            raise ValueError(f"expected {'an integer' if integer else 'a number'} {bound}, got {shown}")
+        if value != 0 and abs(value) < sys.float_info.min:  # a subnormal: its inverse overflows
+            raise ValueError(f"expected {'an integer' if integer else 'a number'} {bound}, got {shown}")
         return int(value) if integer else float(value)
 
     check.range = bound  # type: ignore[attr-defined]
@@ -529,7 +547,9 @@ def parse_override(item: str) -> tuple[str, Any]:
         raise ConfigError(_shown(key), f"a control character ({bad!r}) in the value, expected one line")
     try:
         parsed = tomllib.loads(f"v = {raw}")
-    except tomllib.TOMLDecodeError as e:
+    except ValueError as e:  # TOMLDecodeError, or an integer beyond Python's digit limit
+        if not isinstance(e, tomllib.TOMLDecodeError):
+            raise ConfigError(key, f"an integer of over {sys.get_int_max_str_digits()} digits") from None
         if raw.strip().startswith(_LITERAL_START):
             raise ConfigError(key, f"expected a TOML value, got {raw.strip()!r} ({e})") from None
         return key, raw
@@ -560,6 +580,8 @@ def read_toml(file: str | Path, max_bytes: int = MAX_CONFIG_BYTES) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(str(file), f"not valid TOML: {e}") from None
+    except ValueError:  # an integer beyond Python's digit limit
+        raise ConfigError(str(file), f"an integer of over {sys.get_int_max_str_digits()} digits") from None
 
 
 class Config:

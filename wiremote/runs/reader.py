@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import stat
 import typing
 from collections.abc import Callable
@@ -49,6 +50,7 @@ __all__ = [
     "StreamEstimate",
     "SweepData",
     "Table",
+    "check_sweep_meta",
     "closed_loop_window",
     "from_sim",
     "is_sweep",
@@ -67,10 +69,16 @@ __all__ = [
 # (a 1 s horizon hid a sixth of a 6 s run's).
 IN_FLIGHT_MARGIN_NS = 100_000_000
 IN_FLIGHT_NS = 1_000_000_000
-# The largest file read from a run directory (a day of 1 kHz robot ticks is about 8 GB of CSV in
-# all; one table of a long run fits below this) and the largest JSON file (run.json, sweep.json).
-MAX_RUN_FILE_BYTES = 4 << 30
+# The largest file read from a run directory, and the largest JSON file (run.json, result.json,
+# <node>.stats.json). A table is held as Python text cells, about ten times its size in memory
+# (a 200 MB CSV took 2.1 GB), so a table is at most 128 MiB: about 2.5 hours of a simulated
+# run's ground truth (14 kB/s at 100 Hz ticks), far beyond a soak's default 10 minutes.
+MAX_RUN_FILE_BYTES = 128 << 20
 MAX_JSON_BYTES = 64 << 20
+# No ground-truth value of a run comes near this (mm, mm/s, rad, s): a day at the fastest wheel
+# speed is 1e8 mm. Beyond it (1e308, inf) the metrics' squares overflow.
+MAX_TRUTH_VALUE = 1e12
+INT64_LIMIT = 2**63  # run.json's times are int64 ns
 
 
 class RunDirectoryError(ValueError):
@@ -118,14 +126,22 @@ class Table:
         if kind is str:
             return np.array(cells, dtype=str)
         try:
+            joined = "".join(cells)  # int() and float() also read `١٢`, full-width digits and `1_0`
+            if not joined.isascii() or "_" in joined:
+                raise ValueError(name)
             values = [kind(c) for c in cells]
+            return np.array(values, dtype=np.int64 if kind is int else np.float64)
+        except OverflowError:  # an integer beyond int64
+            line, bad = next((n, c) for n, c in enumerate(cells) if not -INT64_LIMIT <= int(c) < INT64_LIMIT)
+            raise RunDirectoryError(
+                f"{self.path}: line {line + self._first_line}, column {name}: beyond 64 bits: {bad[:40]!r}"
+            ) from None
         except ValueError:
             line, bad = next((n, c) for n, c in enumerate(cells) if not _parses(kind, c))
             raise RunDirectoryError(
                 f"{self.path}: line {line + self._first_line}, column {name}: "
-                f"not {'an integer' if kind is int else 'a number'}: {bad!r}"
+                f"not {'an integer' if kind is int else 'a number'}: {bad[:40]!r}"
             ) from None
-        return np.array(values, dtype=np.int64 if kind is int else np.float64)
 
     def extend(self, other: Table) -> None:
         """Append another file's rows (a restarted node's earlier incarnation); same header."""
@@ -135,6 +151,8 @@ class Table:
 
 
 def _parses(kind: type, cell: str) -> bool:
+    if not cell.isascii() or "_" in cell:
+        return False
     try:
         kind(cell)
     except ValueError:
@@ -197,6 +215,8 @@ def read_json(path: str | Path, max_bytes: int = MAX_RUN_FILE_BYTES) -> dict | N
         value = json.loads(text)
     except ValueError:  # JSONDecodeError, or a number too long to convert
         return None
+    except RecursionError:  # not torn: no writer nests a thousand levels deep
+        raise RunDirectoryError(f"{path}: JSON nested too deeply, not what a run writes") from None
     if not isinstance(value, dict):
         raise RunDirectoryError(f"{path}: not a JSON object")
     return value
@@ -422,21 +442,55 @@ def read_facts(directory: Path) -> dict:
     if not path.exists():
         return {}
     facts = read_json(path, MAX_JSON_BYTES)
-    return {} if facts is None else facts
+    if facts is None:
+        return {}
+    _check_facts(path, facts)
+    return facts
+
+
+def _check_facts(path: Path, facts: dict) -> None:
+    """The facts the reader and the summary use have the types the writers give them; one
+    RunDirectoryError naming the key otherwise (a go_ns of 1e30 overflowed int64, a text one raised)."""
+
+    def bad(key: str, expected: str) -> RunDirectoryError:
+        shown = repr(facts[key])
+        shown = shown if len(shown) <= 40 else shown[:40] + "…"
+        return RunDirectoryError(f"{path}: {key}: expected {expected}, got {shown}")
+
+    for key in ("go_ns", "end_ns"):
+        value = facts.get(key)
+        if value is not None and not (type(value) is int and 0 <= value < INT64_LIMIT):
+            raise bad(key, "an integer of ns in [0, 2^63)")
+    go_ns, end_ns = facts.get("go_ns"), facts.get("end_ns")
+    if isinstance(go_ns, int) and isinstance(end_ns, int) and end_ns < go_ns:
+        raise bad("end_ns", f"a time after go_ns ({go_ns})")
+    for key in ("wall_s", "measured_s"):
+        value = facts.get(key)
+        if value is not None and not (
+            type(value) in (int, float) and math.isfinite(value) and 0 <= value <= MAX_TRUTH_VALUE
+        ):
+            raise bad(key, "a non-negative number of seconds")
+    for key, kind, expected in (("mode", str, "a text"), ("interrupted", bool, "true or false")):
+        if facts.get(key) is not None and type(facts[key]) is not kind:
+            raise bad(key, expected)
+    if facts.get("failure") is not None and not isinstance(facts["failure"], dict):
+        raise bad("failure", "an object")
 
 
 def unlogged_rejections(directory: Path) -> dict[str, int]:
     """Rejections the services counted but did not write to Rejected.csv (its rate limit and cap),
-    by reason, from every `<node>.stats.json` (earlier incarnations' too); unreadable ones count none."""
+    by reason, from every `<node>.stats.json` (earlier incarnations' too); a missing or torn one
+    counts none, one that is not a regular file, over MAX_JSON_BYTES or not JSON text is a
+    RunDirectoryError."""
     total: dict[str, int] = {}
     directory = Path(directory)
     paths = [directory / layout.stats_file(n) for n in NODES]
     paths += sorted((directory / layout.INCARNATIONS).glob("*/*.stats.json"))
     for path in paths:
-        try:
-            stats = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        if not path.exists():
             continue
+        # Read bounded, a regular file only: a FIFO hung here, /dev/zero read 2.7 GB.
+        stats = read_json(path, MAX_JSON_BYTES)
         unlogged = stats.get("rejected_unlogged") if isinstance(stats, dict) else None
         if isinstance(unlogged, dict):
             for reason, count in unlogged.items():
@@ -473,10 +527,34 @@ def _event_reader(directory: Path) -> Callable[[str, type], list]:
     return read
 
 
+def _check_truth(table: Table, values: dict[str, np.ndarray], time_column: str) -> None:
+    """Every ground-truth value finite and within MAX_TRUTH_VALUE, and time strictly increasing
+    (a time-reversed file reported a progress of -806 mm); one RunDirectoryError naming the line."""
+    for name, column in values.items():
+        if column.dtype.kind == "i":
+            continue  # t_ns, an int64 already: a host's monotonic clock, beyond any value bound
+        bad = ~(np.abs(column) <= MAX_TRUTH_VALUE)  # NaN too
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise RunDirectoryError(
+                f"{table.path}: line {i + 2}, column {name}: {table.cells(name)[i]!r} is not a value a run "
+                f"records (finite, within ±{MAX_TRUTH_VALUE:g})"
+            )
+    t = values[time_column]
+    backwards = np.diff(t) <= 0
+    if backwards.any():
+        i = int(np.argmax(backwards)) + 1
+        raise RunDirectoryError(
+            f"{table.path}: line {i + 2}, column {time_column}: time {table.cells(time_column)[i]} does not "
+            f"follow {table.cells(time_column)[i - 1]}: the ground truth's times must increase"
+        )
+
+
 def _read_sim(directory: Path, config: Config, facts: dict, truth_table: Table) -> RunData:
     truth = {c: truth_table.column(c, float) for c in truth_table.columns}
     if "t_s" not in truth:
         raise RunDirectoryError(f"{truth_table.path}: no column 't_s' or 't_ns'")
+    _check_truth(truth_table, truth, "t_s")
     table = read_table(directory / layout.LINKS, layout.LINKS_COLUMNS)
     names, kinds = table.column("link"), table.column("kind")
     sent, released = table.column("sent_ns", int), table.column("released_ns", int)
@@ -533,12 +611,47 @@ def _window(directory: Path, config: Config, facts: dict, t_ns: np.ndarray) -> t
         return int(facts.get("go_ns", t_ns[0])), int(t_ns[-1])
 
 
+def _require_logs(directory: Path) -> None:
+    """Every node's datagram logs are there (in the directory or an earlier incarnation's), unless
+    its stats say it sent (received) nothing: a service creates a log at its first row, so a
+    missing one is empty only then. Otherwise it is missing, and said so: read as empty, its
+    link's datagrams were all counted lost (robot.rx.csv missing: "100% loss")."""
+    dirs = list((directory / layout.INCARNATIONS).glob("*.*"))
+    for node in NODES:
+        stats: dict | None = None
+        for table, what in ((layout.TX, "sent"), (layout.RX, "received")):
+            name = layout.node_file(node, table)
+            if (directory / name).exists() or any((d / name).exists() for d in dirs):
+                continue
+            stats_path = directory / layout.stats_file(node)
+            if stats is None and stats_path.exists():
+                stats = read_json(stats_path, MAX_JSON_BYTES) or {}
+            counts = (stats or {}).get("counts")
+            count = (stats or {}).get("accepted") if table == layout.RX else None
+            if table == layout.TX and isinstance(counts, dict):
+                count = counts.get("sent", 0)
+            if type(count) is int and count == 0:
+                continue  # it never sent (received) one: the empty log it never created
+            said = (
+                f"its stats count {count}"
+                if type(count) is int
+                else f"no {stats_path.name} says it {what} none"
+            )
+            raise RunDirectoryError(
+                f"{directory / name}: missing, the log of the datagrams the {node} {what} ({said}): "
+                "their fate is unknown, not lost"
+            )
+
+
 def _read_realtime(directory: Path, config: Config, facts: dict, truth_table: Table) -> RunData:
+    _require_logs(directory)
     t_ns = truth_table.column("t_ns", int)
+    poses = {c: truth_table.column(c, float) for c in layout.POSE_COLUMNS}
+    _check_truth(truth_table, {**poses, "t_ns": t_ns}, "t_ns")
     go, end = _window(directory, config, facts, t_ns)
     facts = {**facts, "go_ns": go, "end_ns": end}
     keep = (t_ns >= go) & (t_ns <= end)
-    truth = {c: truth_table.column(c, float)[keep] for c in layout.POSE_COLUMNS}
+    truth = {c: poses[c][keep] for c in layout.POSE_COLUMNS}
     truth["t_s"] = (t_ns[keep] - go) * 1e-9
     for c in ("local_ns", "lateness_ns"):
         if c in truth_table:
@@ -623,6 +736,26 @@ class SweepData:
         return list(self.meta.get("grid", {})) or [c[5:] for c in self.columns if c.startswith("grid.")]
 
 
+def check_sweep_meta(path: Path, meta: dict, require_base: bool = False) -> None:
+    """A sweep.json's fields have the types a sweep writes: `grid` an object of lists of value
+    texts, `base` an object of config values (required to resume: it is compared), `repeats` a
+    count, `paired` true or false. One RunDirectoryError naming the field otherwise."""
+    grid = meta.get("grid", {})
+    if not isinstance(grid, dict) or not all(
+        isinstance(v, list) and all(isinstance(x, str) for x in v) for v in grid.values()
+    ):
+        raise RunDirectoryError(f"{path}: 'grid' is not an object of lists of value texts")
+    if "base" not in meta and require_base:
+        raise RunDirectoryError(f"{path}: no 'base' (the configuration the runs were made with)")
+    if not isinstance(meta.get("base", {}), dict):
+        raise RunDirectoryError(f"{path}: 'base' is not an object of config values")
+    repeats = meta.get("repeats", 0)
+    if type(repeats) is not int or not 0 <= repeats < INT64_LIMIT:
+        raise RunDirectoryError(f"{path}: 'repeats' is not a count of runs")
+    if type(meta.get("paired", False)) is not bool:
+        raise RunDirectoryError(f"{path}: 'paired' is not true or false")
+
+
 def is_sweep(directory: str | Path) -> bool:
     """Whether a directory is a sweep's (it has results.csv)."""
     return (Path(directory) / layout.SWEEP_RESULTS).exists()
@@ -635,9 +768,7 @@ def read_sweep(directory: str | Path) -> SweepData:
     meta = read_json(meta_path) if meta_path.exists() else {}
     if meta is None:
         raise RunDirectoryError(f"{meta_path}: not JSON")
-    grid = meta.get("grid", {})
-    if not isinstance(grid, dict) or not all(isinstance(v, list) for v in grid.values()):
-        raise RunDirectoryError(f"{meta_path}: 'grid' is not an object of value lists")
+    check_sweep_meta(meta_path, meta)
     table = read_table(directory / layout.SWEEP_RESULTS)
     if not table.columns:
         raise RunDirectoryError(f"{directory / layout.SWEEP_RESULTS}: empty, no sweep results")
