@@ -77,6 +77,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
+from netem.argtypes import check_address
 from netem.buckets import DELAY_BOUNDS_MS
 from netem.model import LinkModel, SharedServer
 from netem.profile import Profile, parse_profile
@@ -284,10 +285,12 @@ class Address:
 
     @classmethod
     def parse(cls, text: str) -> Address:
-        """`H:P`, `[v6]:P`; raises ValueError with a one-line message."""
+        """`H:P`, `[v6]:P`; raises ValueError with a one-line message (a port of ASCII digits,
+        a host a socket can use: netem.argtypes.check_address, for the Toxiproxy API's JSON too)."""
         host, sep, port = text.rpartition(":")
         if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise ValueError(f"expected HOST:PORT, got {text!r}")
+            raise ValueError(f"expected HOST:PORT, got {text[:80]!r}")
+        check_address(text)
         host = host.strip("[]") or "127.0.0.1"
         return cls(host, int(port))
 

@@ -517,3 +517,30 @@ def test_put_profile_does_not_tell_whether_a_file_exists(tmp_path):
     assert {status for status, _ in answers} == {400}
     assert len(messages) == 1, messages  # the same words for a missing, a secret and a bad file
     assert "hunter2" not in str(answers)
+
+
+@pytest.mark.parametrize(
+    "field, address",
+    [
+        ("listen", "127.0.0.1:٣٣"),  # Arabic-Indic digits: int() reads them as port 33
+        ("upstream", "127.0.0.1:٣٣"),
+        ("upstream", "x" * 5000 + ":1"),  # a host no resolver encodes (UnicodeError at start)
+        ("upstream", "a..b:1"),
+    ],
+)
+def test_an_address_a_socket_cannot_use_is_a_400_before_anything_starts(field, address):
+    async def scenario(server, port):
+        body = {
+            "name": "p",
+            "listen": "127.0.0.1:0",
+            "upstream": "127.0.0.1:9",
+            "enabled": False,
+            field: address,
+        }
+        created = await _exchange(port, _request("POST", "/proxies", json.dumps(body), _JSON))
+        _, listed = await _exchange(port, _request("GET", "/proxies"))
+        return created, listed
+
+    (status, body), listed = _toxiproxy(scenario)
+    assert status == 400 and len(body["error"]) < 400, body
+    assert listed == {}
