@@ -331,6 +331,21 @@ BAD: list[tuple[list[str], str]] = [
     ([*SIM, "--set", f"warmup_s={N5000}"], "warmup_s"),
     ([*SIM, "--set", f"camera.fps=[{N5000}]"], "camera.fps"),
     ([*SIM, "--set", f"slip.edges_mm_s=[{N400}]"], "slip.edges_mm_s"),
+    # 16 edges are 17 bins, more than a stage message carries at cuts 2-4 (the sim then failed
+    # to encode, `run` refused every stage message): the tables' keys agree with it, so only
+    # the bound refuses it.
+    (
+        [
+            *SIM,
+            "--set",
+            f"slip.edges_mm_s=[{','.join(str(10 * i) for i in range(1, 17))}]",
+            *(
+                f"--set=slip.{t}=[{','.join(['0'] * 17)}]"
+                for t in ("world_mean_mm_s", "world_sd_mm_s", "prior_mean_mm_s", "prior_sd_mm_s")
+            ),
+        ],
+        "slip.edges_mm_s: expected at most 15 numbers",
+    ),
     (["sweep", "--grid", f"camera.fps=[{N5000}]", "--out", "{dir}/s"], "camera.fps"),
     (["sweep", "--grid", f"camera.fps=30,{N400}", "--out", "{dir}/s"], "camera.fps"),
     ([*SIM, "--set", "seed=-1"], "seed"),

@@ -20,6 +20,7 @@ from typing import Any
 from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
 from netem.traces import InputFileError, one_line, read_bounded_text
+from wiremote.model.slip import MAX_BINS
 from wiremote.nodes.node import MAX_OBSERVATION_AGE_MS
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
@@ -134,7 +135,9 @@ def boolean(value):
     return value
 
 
-def numbers(length: int | None = None, item: Callable[[Any], Any] | None = None):
+def numbers(
+    length: int | None = None, item: Callable[[Any], Any] | None = None, max_length: int | None = None
+):
     item = item or number()
 
     def check(value):
@@ -142,11 +145,15 @@ def numbers(length: int | None = None, item: Callable[[Any], Any] | None = None)
             raise ValueError(f"expected a list of numbers, got {value!r}")
         if length is not None and len(value) != length:
             raise ValueError(f"expected {length} numbers, got {len(value)}")
+        if max_length is not None and len(value) > max_length:
+            raise ValueError(f"expected at most {max_length} numbers, got {len(value)}")
         return [item(v) for v in value]
 
     schema: dict[str, Any] = {"type": "array", "items": getattr(item, "json", {})}
     if length is not None:
         schema["minItems"] = schema["maxItems"] = length
+    if max_length is not None:
+        schema["maxItems"] = max_length
     check.json = schema  # type: ignore[attr-defined]
     return check
 
@@ -407,8 +414,9 @@ SCHEMA: dict[str, Key] = {
     ),
     "slip.edges_mm_s": Key(
         [400.0],
-        numbers(item=number(0, MAX_SPEED_MM_S, low_open=True)),
-        "bin edges of |commanded speed| (mm/s), increasing",
+        # At most MAX_BINS bins: the stage message carries the table at cuts 2-4.
+        numbers(item=number(0, MAX_SPEED_MM_S, low_open=True), max_length=MAX_BINS - 1),
+        f"bin edges of |commanded speed| (mm/s), increasing; at most {MAX_BINS - 1}",
     ),
     "slip.world_mean_mm_s": Key(
         [-45.7, -146.0],

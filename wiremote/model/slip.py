@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "MAX_BINS",
     "PRIOR_SLIP",
     "WORLD_SLIP",
     "BinnedErrorModel",
@@ -27,6 +28,12 @@ __all__ = [
     "apply_error",
     "estimate_slip",
 ]
+
+
+# The most bins a slip table may have: at cuts 2-4 the robot's model crosses the wire in the stage
+# message, whose slip arrays hold at most this many (PROTOCOL.md §3). The config's edges are
+# bounded by it, so that a table the simulator runs is one the wire carries.
+MAX_BINS = 16
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,7 @@ from typing import Any, Final, Protocol, TypeAlias
 import msgpack
 import msgspec
 
+from wiremote.model.slip import MAX_BINS  # entries of a slip-model tuple
 from wiremote.nodes.cuts import STAGE_MESSAGES
 from wiremote.nodes.messages import (
     SYNC_LIFESPAN_NS,
@@ -150,7 +151,6 @@ _SHA256_BLOCK: Final = 64  # bytes: HMAC pads its key to the hash's block
 # ~1.4 kB; well under a 1500-byte Ethernet MTU, so nothing is ever IP-fragmented.
 MAX_DATAGRAM_BYTES: Final = 1400
 MAX_APPLIED: Final = 32  # AppliedCommand entries in one RobotStatus
-MAX_BINS: Final = 16  # entries of a slip-model tuple
 MAX_ECHOES: Final = 32  # stage messages echoed in one RobotStatus
 MAX_NAME_CHARS: Final = 32
 MAX_ABS_FLOAT: Final = 1e12  # no position, speed or angle on the wire comes close
