@@ -471,6 +471,9 @@ class Link:
         self.path = SendPath(stray=stray_stamps)  # sends, and times each where it crosses the interface
         # Converts the kernel's transmit stamps (CLOCK_REALTIME); the proxy refreshes its offset.
         self.kernel_clock = kernel_clock if kernel_clock is not None else KernelClock()
+        # Its proxy stopped while the release thread goes on for others (SharedThreads): a
+        # copy still due is dropped, its socket is closed.
+        self.closed = False
 
     @property
     def profile(self) -> Profile:
@@ -638,6 +641,8 @@ class Link:
 
     def _release(self, copy: _Copy, due_ns: int) -> None:
         """Runs on the release thread (or inline when already due): send, then count."""
+        if self.closed:
+            return
         reason = None
         try:
             sent_ns = self._send(copy.sock, copy.data, copy.addr, due_ns)
@@ -789,6 +794,43 @@ class ReadThread:
         return got
 
 
+class SharedThreads:
+    """One read thread and one release thread, with their lock, for the proxies of one process
+    that are created at run time (the Toxiproxy API's): the threads do not grow in number with
+    the proxies (each had its own two: 64 proxies, 129 threads). They start with the first
+    proxy that starts and stop with the last that stops.
+
+    What the proxies then share: the lock (one proxy's reads wait for another's), the release
+    thread's error counts and its lead (every proxy sends on the same host), and the fast path
+    of a link without impairment, which leaves from the read thread only while no copy of any
+    proxy is due (else it goes through the release thread, in order)."""
+
+    def __init__(self, spin_ns: int = DEFAULT_SPIN_NS, busy_poll_ns: int = 0) -> None:
+        self.scheduler = ReleaseScheduler(spin_ns=spin_ns, clock=clock_ns)
+        self.lock = threading.RLock()
+        self.events = RateLimitedLog(log)
+        self.stray: dict[int, int] = {}  # transmit stamps the read thread drained, by descriptor
+        self.busy_poll_ns = busy_poll_ns
+        self._reader: ReadThread | None = None
+        self.users = 0  # proxies started and not yet stopped
+
+    def acquire(self, loop: asyncio.AbstractEventLoop) -> ReadThread:
+        """The read thread for one more proxy (both threads started if they are not)."""
+        if self._reader is None:
+            self._reader = ReadThread(loop, self.events, self.lock, self.stray, self.busy_poll_ns)
+        self.scheduler.start()
+        self.users += 1
+        return self._reader
+
+    def release(self) -> None:
+        """One proxy fewer; the last one stops both threads."""
+        self.users -= 1
+        if self.users <= 0 and self._reader is not None:
+            self._reader.close()
+            self._reader = None
+            self.scheduler.stop()
+
+
 class Mapping:
     """One client's NAT entry: its own upstream socket."""
 
@@ -804,15 +846,19 @@ class Mapping:
 class UdpProxy:
     """The proxy. `await start()`, then `await stop()`; runs on the current event loop."""
 
-    def __init__(self, config: ProxyConfig) -> None:
+    def __init__(self, config: ProxyConfig, threads: SharedThreads | None = None) -> None:
         self.config = config
         self.events = RateLimitedLog(log)
-        self.scheduler = ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns)
+        self.threads = threads  # shared with other proxies of this process, or None: its own
+        self.scheduler = (
+            ReleaseScheduler(spin_ns=config.spin_ns, clock=clock_ns) if threads is None else threads.scheduler
+        )
         # Held by the read thread for each wake-up's reads, and by whatever else changes what
         # they use (profiles, mappings) or reads it whole (statistics): reentrant, as those nest.
-        self.lock = threading.RLock()
+        self.lock = threading.RLock() if threads is None else threads.lock
         self.kernel_clock = KernelClock()
-        self._stray_stamps: dict[int, int] = {}  # transmit stamps the read thread drained, by descriptor
+        # Transmit stamps the read thread drained, by descriptor.
+        self._stray_stamps: dict[int, int] = {} if threads is None else threads.stray
         up_rng, down_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
         # One process carries both directions, so a shared medium is one server object.
         server = SharedServer() if config.shared_medium else None
@@ -888,10 +934,13 @@ class UdpProxy:
                 "every datagram would come back to it, forever"
             )
         self._listen_sock = sock
-        self.scheduler.start()
-        self._watch = ReadThread(
-            self._loop, self.events, self.lock, self._stray_stamps, self.config.busy_poll_ns
-        )
+        if self.threads is not None:
+            self._watch = self.threads.acquire(self._loop)
+        else:
+            self.scheduler.start()
+            self._watch = ReadThread(
+                self._loop, self.events, self.lock, self._stray_stamps, self.config.busy_poll_ns
+            )
         self._listen_rx = _RxSocket(sock, self.up)
         self._watch.watch(sock, self._read_listen)
         self._expiry_task = asyncio.create_task(self._expire_idle_mappings())
@@ -902,6 +951,9 @@ class UdpProxy:
             self._expiry_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._expiry_task
+        if self.threads is not None:
+            await self._stop_shared()
+            return
         if self._watch is not None:
             self._watch.close()  # first: no read may use a socket closed below
         self.scheduler.stop()
@@ -910,6 +962,23 @@ class UdpProxy:
                 self._close_mapping(mapping)
         if self._listen_sock is not None and self._listen_sock.fileno() >= 0:
             self._listen_sock.close()
+
+    async def _stop_shared(self) -> None:
+        """`stop` with threads shared: this proxy's sockets leave the read thread and close, its
+        copies still due are dropped when their time comes; the threads go on for the others."""
+        assert self.threads is not None
+        with self.lock:
+            for link in self.links.values():
+                link.closed = True
+            for mapping in list(self.mappings.values()):
+                self._close_mapping(mapping)
+            if self._listen_sock is not None and self._listen_sock.fileno() >= 0:
+                if self._watch is not None:
+                    self._watch.unwatch(self._listen_sock)
+                self._listen_sock.close()
+        if self._watch is not None:
+            self._watch = None
+            self.threads.release()
 
     # -- reading --------------------------------------------------------------
 

@@ -28,7 +28,7 @@ from typing import Any
 
 from netem.http import MAX_JSON_DEPTH, json_depth
 from netem.profile import Profile, ProfileError, parse_profile
-from netem.proxy import Address, ProxyConfig, UdpProxy
+from netem.proxy import Address, ProxyConfig, SharedThreads, UdpProxy
 
 VERSION = "2.12.0-wiremote"  # the Toxiproxy API this follows, and that it is not Toxiproxy itself
 STREAMS = {"upstream": "up", "downstream": "down"}
@@ -147,6 +147,8 @@ class ToxiproxyApi:
         self.proxies: dict[str, HostedProxy] = {}
         self.seed = seed
         self.max_proxies = max_proxies
+        # The proxies created here read and release on two threads in all, however many there are.
+        self.threads = SharedThreads()
 
     def running(self) -> dict[str, UdpProxy]:
         """The started proxies by name (what /metrics reports)."""
@@ -320,7 +322,7 @@ class ToxiproxyApi:
             down_profile=hosted.profile("down"),
             seed=hosted.seed,
         )
-        proxy = UdpProxy(config)
+        proxy = UdpProxy(config, self.threads)
         try:
             await proxy.start()
         except (OSError, socket.gaierror) as exc:
