@@ -187,3 +187,22 @@ def test_the_shortcut_for_intact_copies_changes_nothing(monkeypatch, overrides):
     assert fast.events == parsed.events
     assert fast.links == parsed.links
     assert all((fast.truth[k] == parsed.truth[k]).all() for k in fast.truth)
+
+
+def test_a_peer_moves_on_its_newest_datagram_only_and_the_move_is_recorded():
+    """A peer's address follows a fresh datagram of a stream it sends this node alone, and the
+    move is a PeerMoved event; a reordered older one (accepted: inside the window) does not take
+    it back, nor does a sync request (which the peer sends every node it syncs with)."""
+    config = resolve()
+    robot = Endpoint(build.robot_node(config, 0), p.Codec("robot", simulator.SIM_KEY, 1))
+    controller = p.Codec("controller", simulator.SIM_KEY, 1)
+    first, moved, late, sync = ("192.0.2.1", 9), ("192.0.2.2", 9), ("203.0.113.5", 666), ("203.0.113.6", 7)
+    older = controller.encode(p.WheelCommand(1, 10, 1.0, 1.0))
+    assert robot.receive(controller.encode(p.WheelCommand(0, 5, 1.0, 1.0)), first, 20) is not None
+    assert robot.receive(controller.encode(p.WheelCommand(2, 15, 1.0, 1.0)), moved, 30) is not None
+    assert robot.receive(older, late, 40) is not None  # seq 1, sent before seq 2: accepted, reordered
+    assert robot.receive(controller.encode(p.SyncRequest(3, 35)), sync, 50) is not None
+    assert robot.addresses["controller"] == moved
+    assert [e for e in robot.take_events() if type(e) is ev.PeerMoved] == [
+        ev.PeerMoved(30, "controller", "192.0.2.2:9", "192.0.2.1:9")
+    ]

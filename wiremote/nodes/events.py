@@ -119,6 +119,16 @@ class PeerRestarted(NamedTuple):
     peer: str
 
 
+class PeerMoved(NamedTuple):
+    """A peer's datagrams now come from another address (its endpoint sends there from now on):
+    a fresh, authentic datagram of a stream that peer sends this node alone came from it."""
+
+    t_ns: int
+    peer: str
+    address: str  # the new one, HOST:PORT (a name in the simulator)
+    was: str  # the one before
+
+
 # Any record a node reports.
 Event: TypeAlias = (
     Tick
@@ -132,4 +142,5 @@ Event: TypeAlias = (
     | ClockSample
     | Rejected
     | PeerRestarted
+    | PeerMoved
 )

@@ -698,6 +698,11 @@ class Codec:
         self._streams[(sender, stream)] = state
         return sender, message
 
+    def is_newest(self, sender: str, stream: str, message: Message) -> bool:
+        """Whether `message`, accepted, is the latest sent of its stream from `sender`."""
+        state = self._streams.get((sender, stream))
+        return state is not None and state.newest_sent_ns == message.sent_ns
+
     def _switch_epoch(self, sender: str, peer: _PeerEpochs, epoch: int) -> None:
         """`epoch` becomes the sender's current one, the current one the previous (its stream
         states kept); the node is told the sender restarted."""

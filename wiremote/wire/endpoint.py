@@ -84,8 +84,8 @@ class Endpoint:
             where = "" if addr is None else f"{_address_text(addr)} "
             self._events.append(ev.Rejected(now_ns, e.reason, f"{where}{e.detail}"))
             return None
-        if addr is not None and (STREAM_OF[type(message)] in BINDING_STREAMS or sender not in self.addresses):
-            self.addresses[sender] = addr
+        if addr is not None:
+            self._follow(sender, message, addr, now_ns)
         restarted = self.codec.restarted
         if restarted:
             for peer in restarted:
@@ -93,6 +93,22 @@ class Endpoint:
             restarted.clear()
         node.handle_message(sender, message, now_ns)
         return sender, message
+
+    def _follow(self, sender: str, message: Message, addr: Hashable, now_ns: int) -> None:
+        """Where `sender` is now: a sync datagram gives only a first address; a datagram of a
+        stream it sends this node alone moves it, if no datagram of that stream was sent later
+        (a reordered one does not take the peer back), and the move is recorded."""
+        known = self.addresses.get(sender)
+        if known is None:
+            self.addresses[sender] = addr
+            return
+        stream = STREAM_OF[type(message)]
+        if known == addr or stream not in BINDING_STREAMS:
+            return
+        if not self.codec.is_newest(sender, stream, message):
+            return
+        self.addresses[sender] = addr
+        self._events.append(ev.PeerMoved(now_ns, sender, _address_text(addr), _address_text(known)))
 
     def datagrams_to_send(self) -> list[tuple[str, bytes, Parsed]]:
         """What the node sent since the last call: (peer, its datagram, what that carries:
