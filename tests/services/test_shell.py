@@ -10,7 +10,7 @@ from netem.proxy import Address
 from wiremote.config import build
 from wiremote.config.resolution import resolve
 from wiremote.runs import layout
-from wiremote.services.base import REJECT_LOG_PER_S, RunLogs
+from wiremote.services.base import REJECT_LOG_PER_S, DatagramReceiver, RunLogs
 from wiremote.services.camera import CameraService
 from wiremote.services.controller import ControllerService
 from wiremote.services.robot import RobotService
@@ -219,3 +219,31 @@ def test_an_exception_on_the_tick_thread_stops_the_robot_service_loudly(tmp_path
     assert service.exit_status == 1
     assert service.counts["internal_error"] == 1
     assert service._stop.is_set()
+
+
+def _broken(*args):
+    raise KeyError("a bug of the node")
+
+
+def test_an_exception_in_the_node_on_a_datagram_stops_the_service_loudly(tmp_path):
+    """Before, it was counted and the service went on with a node in a half-changed state."""
+    service, _, clock = _controller(tmp_path)
+    service.node.handle_message = _broken
+    clock.now = 1_000_000_400
+    receiver = DatagramReceiver(service, service.on_datagram)
+    receiver.datagram_received(p.Codec("robot", KEY, 7).encode(p.RobotStatus(0, 30, (), (), ())), ROBOT_AT)
+    assert service.exit_status == 1 and service._stop.is_set()
+    assert service.counts["internal_error"] == 1
+    # What a peer sends wrongly is refused by the checks, counted, and stops nothing.
+    healthy, _, _ = _controller(tmp_path / "healthy")
+    DatagramReceiver(healthy, healthy.on_datagram).datagram_received(b"\x00" * 40, ROBOT_AT)
+    assert healthy.exit_status == 0 and healthy.codec.rejected["auth"] == 1
+
+
+def test_an_exception_in_the_nodes_timer_stops_the_service_loudly(tmp_path):
+    service, _, clock = _controller(tmp_path)
+    clock.true_deadline_ns = lambda local_ns: 0  # long due: no waiting
+    service.node.handle_timer = _broken
+    service._fire(clock.now)
+    assert service.exit_status == 1 and service._stop.is_set()
+    assert service.counts["internal_error"] == 1

@@ -181,7 +181,10 @@ def lock_directory(directory: Path, name: str) -> int:
 
 class DatagramReceiver(asyncio.DatagramProtocol):
     """A service's socket: each datagram to `receive(data, addr)` (the service's `on_datagram`, or
-    the camera's `on_truth`); an exception is counted, never the end of the service."""
+    the camera's `on_truth`). What a peer sends is refused by the endpoint's checks, counted by
+    reason; an exception beyond those is a bug of the node or the endpoint, whose state may now
+    be half changed: it is counted and stops the service loudly (exit status 1, named by `run`),
+    never a process that goes on half alive."""
 
     def __init__(self, service: Service, receive: Callable[[bytes, Any], None]):
         self.service = service
@@ -190,8 +193,9 @@ class DatagramReceiver(asyncio.DatagramProtocol):
     def datagram_received(self, data: bytes, addr) -> None:
         try:
             self.receive(data, addr)
-        except Exception as e:  # nothing a peer sends may stop the service
+        except Exception as e:
             self.service.count_internal(e)
+            self.service.fail(f"internal error handling a datagram from {addr}: {e!r}"[:300])
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable: the peer (or its proxy) is not up. Not a datagram.
@@ -438,8 +442,10 @@ class Service:
             with self.lock:
                 self.on_timer(now_ns)
                 self.drain(now_ns)
-        except Exception as e:
+        except Exception as e:  # a bug of the node: loudly, as on the robot's tick thread
             self.count_internal(e)
+            self.fail(f"internal error in the node's timer: {e!r}"[:300])
+            return
         self.arm_timer()
 
     def on_timer(self, now_ns: int) -> None:
