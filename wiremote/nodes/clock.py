@@ -88,8 +88,11 @@ class PeerClock:
     def to_local(self, peer_ns: int) -> int:
         """A time of the peer's clock in ours, ns."""
         # offset depends on local time only through ppm-scale drift: one fixed-point step suffices.
-        guess = peer_ns - self.offset_ns(peer_ns - int(self._offset_ns))
-        return int(peer_ns - self.offset_ns(int(guess)))
+        # offset_ns inlined (the same operations in the same order): the codec's age checks and
+        # the nodes call this for nearly every datagram.
+        offset, drift, origin = self._offset_ns, self._drift, self._origin_ns
+        guess = peer_ns - (offset + drift * (peer_ns - int(offset) - origin))
+        return int(peer_ns - (offset + drift * (int(guess) - origin)))
 
     @property
     def drift_ppm(self) -> float:
