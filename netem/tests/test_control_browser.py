@@ -16,41 +16,12 @@ import urllib.request
 
 import pytest
 
-from netem.control import ControlServer, host_allowed
-from netem.proxy import Address
-from netem.tests.test_control_safety import TOKEN, _proxy
+from netem.control import host_allowed
+from netem.tests.test_control_safety import TOKEN, _proxy, _serve
+from netem.tests.test_control_safety import _exchange as _send
+from netem.tests.test_control_safety import _request as _raw
 
 EVIL = "http://evil.example"
-
-
-def _raw(method: str, path: str, body: str = "", headers: dict | None = None) -> bytes:
-    lines = [f"{method} {path} HTTP/1.1"]
-    if body or method in ("POST", "PUT", "PATCH"):
-        lines.append(f"Content-Length: {len(body.encode())}")
-    lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
-    return ("\r\n".join(lines) + "\r\n\r\n" + body).encode()
-
-
-async def _send(port: int, data: bytes) -> tuple[int, dict | None]:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    writer.write(data)
-    await writer.drain()
-    reply = await asyncio.wait_for(reader.read(), 5)
-    writer.close()
-    head, _, body = reply.partition(b"\r\n\r\n")
-    return int(head.split()[1]), (json.loads(body) if body else None)
-
-
-def _serve(scenario, token=None, proxy=None):
-    async def main():
-        server = ControlServer(proxy, Address("127.0.0.1", 0), token)
-        await server.start()
-        try:
-            return await scenario(server, server.bound_address.port)
-        finally:
-            await server.stop()
-
-    return asyncio.run(main())
 
 
 def _create(name: str) -> str:

@@ -33,18 +33,24 @@ async def _exchange(port: int, data: bytes) -> tuple[int, dict]:
     reply = await asyncio.wait_for(reader.read(), 5)
     writer.close()
     head, _, body = reply.partition(b"\r\n\r\n")
-    return int(head.split()[1]), json.loads(body)
+    return int(head.split()[1]), (json.loads(body) if body else None)
 
 
 def _request(method: str, path: str, body: str = "", headers: dict | None = None) -> bytes:
-    lines = [f"{method} {path} HTTP/1.1", f"Content-Length: {len(body.encode())}"]
+    """A request as raw bytes: a Content-Length with a body or for a method that has one."""
+    lines = [f"{method} {path} HTTP/1.1"]
+    if body or method in ("POST", "PUT", "PATCH"):
+        lines.append(f"Content-Length: {len(body.encode())}")
     lines += [f"{k}: {v}" for k, v in (headers or {}).items()]
     return ("\r\n".join(lines) + "\r\n\r\n" + body).encode()
 
 
-def _with_server(token, scenario):
+def _serve(scenario, token=None, proxy=None):
+    """`await scenario(server, port)` against a ControlServer of `proxy` (None: the Toxiproxy
+    API alone) on an ephemeral loopback port."""
+
     async def main():
-        server = ControlServer(_proxy(), Address("127.0.0.1", 0), token)
+        server = ControlServer(proxy, Address("127.0.0.1", 0), token)
         await server.start()
         try:
             return await scenario(server, server.bound_address.port)
@@ -52,6 +58,10 @@ def _with_server(token, scenario):
             await server.stop()
 
     return asyncio.run(main())
+
+
+def _with_server(token, scenario):
+    return _serve(scenario, token, _proxy())
 
 
 def test_without_the_token_every_endpoint_is_401_and_with_it_they_work():
@@ -239,15 +249,7 @@ def test_a_request_head_and_body_each_have_a_deadline(monkeypatch, data):
 
 
 def _toxiproxy(scenario):
-    async def main():
-        server = ControlServer(None, Address("127.0.0.1", 0))
-        await server.start()
-        try:
-            return await scenario(server, server.bound_address.port)
-        finally:
-            await server.stop()
-
-    return asyncio.run(main())
+    return _serve(scenario)
 
 
 _JSON = {"Content-Type": "application/json"}
