@@ -14,7 +14,7 @@ from netem.argtypes import bounded_int
 from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
 from wiremote.config.resolution import resolve
 from wiremote.config.schema import Config, ConfigError, default_toml, json_schema
-from wiremote.runs.lock import add_force_option
+from wiremote.runs.lock import DirectoryRefused, add_force_option
 from wiremote.runs.writer import json_text
 
 EXIT_FAILED = 1
@@ -81,18 +81,14 @@ def load_config(args: argparse.Namespace) -> Config:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     from wiremote.analysis.summary import format_table, sim_summary
-    from wiremote.runs.lock import DirectoryRefused, lock_run_directory, shown
+    from wiremote.runs.lock import lock_run_directory, shown
     from wiremote.runs.writer import write_sim_run
     from wiremote.sim.simulator import simulate
 
     config = load_config(args)
     lock = None
     if args.out:  # claimed before simulating: a directory in use or unwritable is said at once
-        try:
-            lock = lock_run_directory(args.out, "sim", fresh=True, force=args.force)
-        except DirectoryRefused as e:
-            print(e.line, file=sys.stderr)
-            return e.status
+        lock = lock_run_directory(args.out, "sim", fresh=True, force=args.force)
     try:
         # The run's records are no cycles and live until the process ends: the cyclic collector
         # stays off while they are made and then leaves them be (it would scan them all once more).
@@ -186,14 +182,9 @@ def _holding(name: str, dest: str, main):
     while it runs: a second writer of that directory is refused (one line, exit status 2)."""
 
     def command(args: argparse.Namespace, config: Config) -> int:
-        from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+        from wiremote.runs.lock import lock_run_directory
 
-        try:
-            lock = lock_run_directory(getattr(args, dest), name)
-        except DirectoryRefused as e:
-            print(e.line, file=sys.stderr)
-            return e.status
-        with lock:
+        with lock_run_directory(getattr(args, dest), name):
             return main(args, config)
 
     return command
@@ -372,6 +363,9 @@ def _main(argv: list[str] | None) -> int:
     except ConfigError as e:
         print(f"wiremote: config: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except DirectoryRefused as e:  # every writer's lock (wiremote.runs.lock): one line, 2 or 1
+        print(e.line, file=sys.stderr)
+        return e.status
     except KeyboardInterrupt:
         return 130
 

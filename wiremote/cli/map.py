@@ -24,7 +24,7 @@ from wiremote.analysis.sweep import RESULTS, SweepError
 from wiremote.cli.args import REPEATS
 from wiremote.cli.sweep import add_batch_options, add_batch_output_options
 from wiremote.runs import layout
-from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+from wiremote.runs.lock import lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -123,14 +123,9 @@ def cmd_map(args) -> int:
     except SweepError as e:
         print(f"wiremote map: {e}", file=sys.stderr)
         return 2
-    try:
-        # Held here, in the parent, over the runs, the table and the figures: the worker processes
-        # write nothing there.
-        lock = lock_run_directory(args.out, "map")
-    except DirectoryRefused as e:
-        print(e.line, file=sys.stderr)
-        return e.status
-    with lock:
+    # Held here, in the parent, over the runs, the table and the figures: the worker processes
+    # write nothing there. A directory in use is refused in one line (wiremote.cli.main).
+    with lock_run_directory(args.out, "map"):
         try:
             outcome = run_map(
                 args.out,

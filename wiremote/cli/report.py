@@ -20,7 +20,7 @@ from wiremote.analysis.report import (
 from wiremote.analysis.summary import format_table
 from wiremote.analysis.sweep import SweepError, check_metrics, format_cells
 from wiremote.cli.args import DURATION_S, SEED, out_dir
-from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+from wiremote.runs.lock import lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -117,13 +117,10 @@ def cmd_report(args) -> int:
     figures: list[Path] = []
     if not args.no_plots:
         with contextlib.ExitStack() as held:
-            # Every directory a figure goes to is held (wiremote.runs.lock), as any writer's.
-            try:
-                for directory in _written(runs, sweeps, out):
-                    held.enter_context(lock_run_directory(directory, "report"))
-            except DirectoryRefused as e:
-                print(e.line, file=sys.stderr)
-                return e.status
+            # Every directory a figure goes to is held (wiremote.runs.lock), as any writer's; one
+            # in use is refused in one line (wiremote.cli.main).
+            for directory in _written(runs, sweeps, out):
+                held.enter_context(lock_run_directory(directory, "report"))
             if runs:
                 figures += make_figures(runs, out)
             try:

@@ -7,7 +7,7 @@ import sys
 
 from wiremote.analysis.sweep import DEFAULT_METRICS, RESULTS, SweepError, format_cells, parse_grid, run_sweep
 from wiremote.cli.args import DURATION_S, JOBS, MAX_JOBS, MAX_JOBS_PER_CPU, REPEATS, SEED, out_dir
-from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+from wiremote.runs.lock import lock_run_directory
 from wiremote.runs.writer import json_text
 
 
@@ -103,12 +103,8 @@ def cmd_sweep(args) -> int:
         return 2
     try:
         # Held here, in the parent, for the whole sweep: the worker processes write nothing there.
-        lock = lock_run_directory(args.out, "sweep")
-    except DirectoryRefused as e:
-        print(e.line, file=sys.stderr)
-        return e.status
-    try:
-        with lock:
+        # A directory in use is refused in one line (wiremote.cli.main).
+        with lock_run_directory(args.out, "sweep"):
             outcome = run_sweep(
                 grids,
                 args.repeats,

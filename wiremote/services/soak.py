@@ -70,7 +70,7 @@ from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
 from wiremote.nodes.cuts import Placement
 from wiremote.runs import layout
-from wiremote.runs.lock import DirectoryRefused, lock_run_directory
+from wiremote.runs.lock import lock_run_directory
 from wiremote.runs.reader import RunData, read_run
 from wiremote.runs.writer import json_text
 from wiremote.services.run import (
@@ -592,25 +592,24 @@ def main(args: argparse.Namespace, config: Config) -> int:
         else default_out_dir(config).with_name(default_out_dir(config).name + "-soak")
     )
     progress = None if args.json else (lambda line: print(line, flush=True))
-    with Interrupted() as interrupted:  # from the claim on: a signal ends the soak as a failure
+    # From the claim on a signal ends the soak as a failure; a directory in use or holding a run
+    # is refused in one line (wiremote.cli.main).
+    with (
+        Interrupted() as interrupted,
+        lock_run_directory(out, "soak", fresh=True, force=getattr(args, "force", False)),
+    ):
         try:
-            lock = lock_run_directory(out, "soak", fresh=True, force=getattr(args, "force", False))
-        except DirectoryRefused as e:
-            print(e.line, file=sys.stderr)
-            return e.status
-        with lock:
-            try:
-                report = soak(
-                    config,
-                    schedule,
-                    out,
-                    progress,
-                    lambda line: print(line, file=sys.stderr, flush=True),
-                    interrupted,
-                )
-            except OSError as e:  # the run directory could not be written as the soak started
-                print(f"wiremote soak: {out}: {e.strerror or e}", file=sys.stderr)
-                return interrupted.exit_status if interrupted else EXIT_FAILED
+            report = soak(
+                config,
+                schedule,
+                out,
+                progress,
+                lambda line: print(line, file=sys.stderr, flush=True),
+                interrupted,
+            )
+        except OSError as e:  # the run directory could not be written as the soak started
+            print(f"wiremote soak: {out}: {e.strerror or e}", file=sys.stderr)
+            return interrupted.exit_status if interrupted else EXIT_FAILED
     if report.get("error"):
         print(report["error"], file=sys.stderr)
     if args.json:
