@@ -142,9 +142,7 @@ def test_sim_imports_only_what_it_runs():
 def test_sim_keeps_only_its_latest_run(capsys):
     # The last run's records outlive `cmd_sim` (freeing them costs more than the process's end
     # does), but a caller that runs `main` again and again holds one run, not all of them.
-    from wiremote.cli import main as cli_main
-
-    module = sys.modules[cli_main.__module__]
+    module = sys.modules["wiremote.cli.main"]
     for seed in ("1", "2"):
         assert main(["sim", "--duration", "2", "--set", "warmup_s=1", "--seed", seed, "--json"]) == 0
     (kept,) = module._last_run

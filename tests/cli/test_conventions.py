@@ -123,3 +123,15 @@ def test_the_default_config_validates_with_jsonschema():
     validator = jsonschema.Draft202012Validator(schema)
     assert list(validator.iter_errors(tomllib.loads(default_toml()))) == []
     assert len(list(validator.iter_errors({"duration_s": 86401, "bogus": 1}))) == 2
+
+
+def test_version_is_answered_before_the_command_lines_modules_are_imported():
+    """`wiremote --version` took ~0.44 s, the imports of every command (numpy, the config schema,
+    netem); the console script now answers it first (~0.07 s here)."""
+    code = (
+        "import sys\nfrom wiremote.cli import main\nmain(['--version'])\n"
+        "print(sorted(m for m in ('numpy', 'netem', 'wiremote.cli.main') if m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines()[1] == "[]"

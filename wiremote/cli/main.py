@@ -12,6 +12,7 @@ from typing import Any
 
 from netem.argtypes import bounded_int
 from wiremote.cli.args import DURATION_S, SEED, bound_numbers, one_line_errors, out_dir
+from wiremote.cli.version import version
 from wiremote.config.resolution import resolve
 from wiremote.config.schema import Config, ConfigError, default_toml, json_schema
 from wiremote.runs.lock import DirectoryRefused, add_force_option
@@ -238,17 +239,6 @@ def _register_services(subparsers) -> None:
     for action in subparsers.choices["collect"]._actions:
         if action.dest == "run_dir":  # waited on for the nodes' stats: a file would wait forever
             action.type = out_dir
-
-
-def version() -> str:
-    """The installed package's version (pyproject.toml's, through the package metadata)."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as installed
-
-    try:
-        return installed("wiremote")
-    except PackageNotFoundError:  # run from a source tree that was never installed
-        return "unknown (not installed)"
 
 
 class _VersionAction(argparse._VersionAction):
