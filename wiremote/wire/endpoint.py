@@ -84,7 +84,7 @@ class Endpoint:
             where = "" if addr is None else f"{_address_text(addr)} "
             self._events.append(ev.Rejected(now_ns, e.reason, f"{where}{e.detail}"))
             return None
-        if addr is not None:
+        if addr is not None and self.addresses.get(sender) != addr:  # the same place: most datagrams
             self._follow(sender, message, addr, now_ns)
         restarted = self.codec.restarted
         if restarted:
@@ -103,7 +103,7 @@ class Endpoint:
             self.addresses[sender] = addr
             return
         stream = STREAM_OF[type(message)]
-        if known == addr or stream not in BINDING_STREAMS:
+        if stream not in BINDING_STREAMS:
             return
         if not self.codec.is_newest(sender, stream, message):
             return
