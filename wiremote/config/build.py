@@ -56,7 +56,9 @@ __all__ = [
 ]
 
 # Independent random streams per purpose, all from the run's seed.
-STREAMS = ("world", "camera", *LINKS)
+# The seeded streams of a run, by name. New ones go at the end: a stream's seed depends on its
+# index only (SeedSequence.spawn), so the others' draws stay as they were.
+STREAMS = ("world", "camera", *LINKS, "sender")
 
 
 def rngs(seed: int) -> dict[str, np.random.Generator]:
@@ -161,6 +163,7 @@ def strategy(c: Config) -> SendStrategy:
         min_period_ms=c["sender.min_period_ms"],
         max_period_ms=c["sender.max_period_ms"],
         watchdog_ms=c["robot.command_timeout_ms"],
+        rng=rngs(c["seed"])["sender"],
         **_strategy_tuning(c),
     )
 

@@ -448,10 +448,14 @@ SCHEMA: dict[str, Key] = {
         True, boolean, "learn from the robot when each command acted (false: the study's literal arch. 1)"
     ),
     "sender.strategy": Key(
-        "fixed", choice("fixed", "optimal", "acp"), "send strategy of the wireless stream (stage messages)"
+        "fixed",
+        choice("fixed", "optimal", "acp", "poisson"),
+        "send strategy of the wireless stream (stage messages); poisson: exponential gaps, a reference",
     ),
     "sender.period_ms": Key(
-        10.0, number(0.1, 10000), "period of fixed; starting period of optimal and acp (ms)"
+        10.0,
+        number(0.1, 10000),
+        "period of fixed, mean gap of poisson; starting period of optimal and acp (ms)",
     ),
     "sender.min_period_ms": Key(
         1.0, number(0.1, 1000), "optimal/acp: shortest period (ms), at most sender.max_period_ms"
@@ -693,7 +697,7 @@ def _check_consistency(v: dict[str, Any]) -> None:
         raise ConfigError("trajectory.file", "expected a CSV file of waypoints for kind = csv")
     if v["warmup_s"] >= v["duration_s"]:
         raise ConfigError("warmup_s", f"expected less than duration_s ({v['duration_s']})")
-    if v["sender.strategy"] != "fixed":
+    if v["sender.strategy"] not in ("fixed", "poisson"):  # the ones with a period range
         low, high = v["sender.min_period_ms"], v["sender.max_period_ms"]
         if low > high:
             raise ConfigError(

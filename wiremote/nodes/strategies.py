@@ -103,6 +103,35 @@ class FixedPeriod(SendStrategy):
         self._deadline_ns = next_slot_ns(self._deadline_ns, self.period_ns, sent_ns)
 
 
+class PoissonSends(SendStrategy):
+    """Exponential gaps of mean `period_ms` (a Poisson stream): the reference of age-of-information
+    theory (M/M/1 and its multi-source forms), not a good sender — its gaps are as often long as
+    short. Drawn from `rng`, a seeded generator (the config's seed), so a run repeats."""
+
+    name = "poisson"
+
+    def __init__(self, period_ms: float, rng: Any):
+        super().__init__()
+        self.period_ms = period_ms
+        self._rng = rng
+        self._deadline_ns: int | None = None
+
+    def _gap_ns(self) -> int:
+        return max(1, int(self._rng.exponential(self.period_ms) * 1e6))
+
+    def next_send_ns(self, now_ns: int) -> int:
+        """The current deadline; the first call starts the stream one gap after now_ns."""
+        if self._deadline_ns is None:
+            self._deadline_ns = now_ns + self._gap_ns()
+            self.trace.append((now_ns, self.period_ms, "poisson"))
+        return self._deadline_ns
+
+    def on_sent(self, seq: int, sent_ns: int) -> None:
+        """A message left: the next one a fresh gap after its deadline (or after now, if late)."""
+        assert self._deadline_ns is not None
+        self._deadline_ns = max(self._deadline_ns, sent_ns) + self._gap_ns()
+
+
 class _VariablePeriod(SendStrategy):
     """Deadline-based sending at a period that the subclass changes, with a send log."""
 
@@ -890,11 +919,18 @@ def make_strategy(
     watchdog_ms: float | None = None,
     optimal: Mapping[str, Any] | None = None,
     acp: Mapping[str, Any] | None = None,
+    rng: Any = None,
 ) -> SendStrategy:
-    """The strategy `name`; `period_ms` is the fixed period and the others' starting period.
+    """The strategy `name`; `period_ms` is the fixed period, poisson's mean gap and the others'
+    starting period.
 
-    `optimal` / `acp` are keyword overrides of OptimalParams / AcpParams.
+    `optimal` / `acp` are keyword overrides of OptimalParams / AcpParams; `rng`, a seeded
+    numpy Generator, draws poisson's gaps.
     """
+    if name == "poisson":
+        if rng is None:
+            raise ValueError("the poisson strategy needs a seeded generator")
+        return PoissonSends(period_ms, rng)
     if watchdog_ms is not None and name != "fixed" and max_period_ms > watchdog_ms / 2:
         raise ValueError(
             f"sender.max_period_ms = {max_period_ms:g} leaves no margin below the robot's "
