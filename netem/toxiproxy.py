@@ -295,7 +295,16 @@ class ToxiproxyApi:
                     await self.update(existing, {"enabled": _bool(spec, "enabled", True)})
                     out.append(existing)
                     continue
-                await self.delete(existing)
+                # Replaced as PATCH replaces, all or nothing: when the new link cannot start the
+                # old one goes on (it was deleted first, and lost). A replaced proxy is a new one:
+                # its toxics go, as Toxiproxy's.
+                changes = {key: spec[key] for key in ("listen", "upstream") if key in spec}
+                await self.update(existing, changes | {"enabled": _bool(spec, "enabled", True)})
+                existing.toxics.clear()
+                if existing.proxy is not None:
+                    self._apply(existing)
+                out.append(existing)
+                continue
             out.append(await self.create(spec))
         return out
 

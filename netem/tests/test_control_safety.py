@@ -546,3 +546,36 @@ def test_an_address_a_socket_cannot_use_is_a_400_before_anything_starts(field, a
     (status, body), listed = _toxiproxy(scenario)
     assert status == 400 and len(body["error"]) < 400, body
     assert listed == {}
+
+
+def test_a_populate_that_cannot_start_a_replacement_keeps_the_proxy_it_would_replace():
+    """/populate replaced a proxy of the same name by deleting it first: when the new one could
+    not start (its listen address in use), the old one was gone. Now it is replaced as PATCH
+    replaces, all or nothing; a replacement that starts drops the old one's toxics, as
+    Toxiproxy's does."""
+    from netem.tests.test_proxy import Reflector
+
+    with Reflector() as upstream, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        busy = f"127.0.0.1:{squatter.getsockname()[1]}"
+        first = {"name": "p", "listen": "127.0.0.1:0", "upstream": f"127.0.0.1:{upstream.port}"}
+
+        async def scenario(server, port):
+            _, before = await _exchange(port, _request("POST", "/proxies", json.dumps(first), _JSON))
+            toxic = {"type": "latency", "attributes": {"latency": 5}}
+            await _exchange(port, _request("POST", "/proxies/p/toxics", json.dumps(toxic), _JSON))
+            failed = await _exchange(
+                port, _request("POST", "/populate", json.dumps([first | {"listen": busy}]), _JSON)
+            )
+            _, kept = await _exchange(port, _request("GET", "/proxies/p"))
+            echoed = await asyncio.to_thread(_echo, int(before["listen"].rpartition(":")[2]))
+            moved = await _exchange(
+                port, _request("POST", "/populate", json.dumps([first | {"upstream": "127.0.0.1:9"}]), _JSON)
+            )
+            _, replaced = await _exchange(port, _request("GET", "/proxies/p"))
+            return before, failed, kept, echoed, moved, replaced
+
+        before, (status, body), kept, echoed, (moved_status, _), replaced = _toxiproxy(scenario)
+    assert status == 400 and "cannot start" in body["error"]
+    assert kept["listen"] == before["listen"] and len(kept["toxics"]) == 1 and echoed == b"ping"
+    assert moved_status == 201 and replaced["upstream"] == "127.0.0.1:9" and replaced["toxics"] == []
