@@ -60,6 +60,7 @@ from netem.http import (
     MAX_JSON_DEPTH,
     HttpError,
     HttpServer,
+    browser_mark,
     http_response,
     json_depth,
     read_request,
@@ -73,7 +74,6 @@ from netem.traces import MAX_INPUT_BYTES
 log = logging.getLogger(__name__)
 
 MAX_CONNECTIONS = 64  # open at once: the oldest idle one is closed to make room for a new one
-BROWSER_AGENT_PREFIX = "Mozilla/"  # every browser's User-Agent starts so
 _PORT = re.compile(r"[0-9]{1,5}")
 
 
@@ -124,17 +124,6 @@ def host_allowed(header: str | None, bound: str, configured: str) -> bool:
     if is_loopback(bound):
         return is_loopback(name)
     return _is_ip(name) or name == configured.lower()
-
-
-def _browser_mark(headers: dict[str, str]) -> str | None:
-    """What shows a request came from a web browser, or None."""
-    if "origin" in headers:
-        return "an Origin header"
-    if "sec-fetch-site" in headers:
-        return "a Sec-Fetch-Site header"
-    if headers.get("user-agent", "").startswith(BROWSER_AGENT_PREFIX):
-        return "a browser's User-Agent"
-    return None
 
 
 def _media_type(headers: dict[str, str]) -> str | None:
@@ -309,7 +298,7 @@ class ControlServer(HttpServer):
 
     def screen(self, headers: dict[str, str]) -> None:
         """Raise a 403 for a web browser's request, or one to a Host that is not this server."""
-        mark = _browser_mark(headers)
+        mark = browser_mark(headers)
         if mark is not None:
             self.forbidden += 1
             raise HttpError(403, f"refused: {mark} shows a web browser; the control API serves programs only")

@@ -26,6 +26,7 @@ __all__ = [
     "http_response",
     "json_depth",
     "read_request",
+    "browser_mark",
 ]
 
 MAX_HEADER_BYTES = 8192  # request line and headers together
@@ -89,6 +90,21 @@ def json_depth(text: str) -> int:
         elif char in "]}":
             depth -= 1
     return deepest
+
+
+BROWSER_AGENT_PREFIX = "Mozilla/"  # every browser's User-Agent starts so
+
+
+def browser_mark(headers: dict[str, str]) -> str | None:
+    """What shows a request came from a web browser (lower-cased headers), or None: a control
+    API or a metrics endpoint on loopback answers no web page (as Toxiproxy refuses browsers)."""
+    if "origin" in headers:
+        return "an Origin header"
+    if "sec-fetch-site" in headers:
+        return "a Sec-Fetch-Site header"
+    if headers.get("user-agent", "").startswith(BROWSER_AGENT_PREFIX):
+        return "a browser's User-Agent"
+    return None
 
 
 async def read_request(reader: asyncio.StreamReader) -> tuple[str, str, dict[str, str], bytes]:

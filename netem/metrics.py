@@ -41,7 +41,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 from netem.buckets import DELAY_BUCKETS_S, le
-from netem.http import REQUEST_TIMEOUT_S, HttpError, HttpServer, http_response, read_request
+from netem.http import REQUEST_TIMEOUT_S, HttpError, HttpServer, browser_mark, http_response, read_request
 from netem.proxy import Address
 
 log = logging.getLogger(__name__)
@@ -152,7 +152,10 @@ class MetricsServer(HttpServer):
 
         try:
             try:
-                method, path, _, _ = await asyncio.wait_for(read_request(reader), REQUEST_TIMEOUT_S)
+                method, path, headers, _ = await asyncio.wait_for(read_request(reader), REQUEST_TIMEOUT_S)
+                mark = browser_mark(headers)
+                if mark is not None:  # a web page's request: the counters are not its to read
+                    raise HttpError(403, f"refused: {mark}; the metrics answer no web browser")
                 if path.split("?", 1)[0] != "/metrics":
                     raise HttpError(404, "only /metrics here")
                 if method != "GET":
