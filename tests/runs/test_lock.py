@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from tests.services.test_failsafe import claim_directory
 from wiremote.cli.main import main
 from wiremote.runs import layout
 from wiremote.runs.lock import DirectoryRefused, lock_run_directory
-from wiremote.services.run import claim_directory
 
 WIREMOTE = [sys.executable, "-m", "wiremote.cli"]
 SHORT = ["--duration", "2", "--set", "warmup_s=1"]

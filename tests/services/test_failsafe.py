@@ -20,9 +20,10 @@ import pytest
 
 from wiremote.config.resolution import resolve
 from wiremote.runs import layout
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.reader import read_table
 from wiremote.services.base import REJECT_LOG_PER_S, lock_directory
-from wiremote.services.run import RUN_LOCK, System, claim_directory, realtime_summary
+from wiremote.services.run import RUN_LOCK, System, realtime_summary
 from wiremote.wire import codec as p
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -67,6 +68,14 @@ def test_the_largest_epoch_parses():
 
     args = build_parser().parse_args(["camera", "--epoch", str(2**63 - 1)])
     assert args.epoch == 2**63 - 1
+
+
+def claim_directory(directory, force: bool, command: str):
+    """`run`'s claim of its directory: (lock fd, None), or (None, its one-line refusal)."""
+    try:
+        return lock_run_directory(directory, command, fresh=True, force=force).fd, None
+    except DirectoryRefused as e:
+        return None, e.line
 
 
 def test_a_directory_in_use_or_holding_a_run_is_refused_and_force_replaces(tmp_path):

@@ -47,14 +47,7 @@ from wiremote.analysis.summary import summarise
 from wiremote.config.schema import Config
 from wiremote.nodes.pipeline import Placement
 from wiremote.runs import layout
-from wiremote.runs.lock import (  # noqa: F401  (add_force_option, holds_run, clear_run: used from here)
-    RUN_FILE_PATTERNS,
-    DirectoryRefused,
-    add_force_option,
-    clear_run,
-    holds_run,
-    lock_run_directory,
-)
+from wiremote.runs.lock import DirectoryRefused, lock_run_directory
 from wiremote.runs.mcap_log import write_mcap
 from wiremote.runs.reader import RunDirectoryError, read_run
 from wiremote.runs.writer import write_facts, write_result
@@ -108,15 +101,6 @@ def space_left(directory: Path) -> str:
     if fs.f_bavail * fs.f_frsize < 64 * 1024:
         return f"[Errno {errno.ENOSPC}] {os.strerror(errno.ENOSPC)}: {directory}"
     return ""
-
-
-def claim_directory(directory: Path, force: bool, command: str) -> tuple[int | None, str | None]:
-    """Lock `directory` for a fresh run (wiremote.runs.lock): (lock fd, None), or (None, one-line
-    refusal). Refused if another process holds it, or if it holds a run and not `force`."""
-    try:
-        return lock_run_directory(directory, command, fresh=True, force=force).fd, None
-    except DirectoryRefused as e:
-        return None, e.line
 
 
 def interruption(signum: int, at_s: float | None, command: str) -> dict:

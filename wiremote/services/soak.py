@@ -70,14 +70,13 @@ from wiremote.config.schema import DAY_S, Config, ConfigError, read_toml
 from wiremote.nodes import events as ev
 from wiremote.nodes.cuts import Placement
 from wiremote.runs import layout
-from wiremote.runs.lock import lock_run_directory
+from wiremote.runs.lock import add_force_option, lock_run_directory
 from wiremote.runs.reader import RunData, read_run
 from wiremote.runs.writer import json_text
 from wiremote.services.run import (
     EXIT_FAILED,
     Interrupted,
     System,
-    add_force_option,
     default_out_dir,
     finish,
     free_ports,
