@@ -161,7 +161,7 @@ class Pair:
         self.robot = robot_node(config(cut, *extra), ROBOT_OFF_NS)
 
     def drain(self, node) -> tuple[list, list]:
-        return node.take_outgoing(), node.take_events()
+        return list(node.take_outgoing()), list(node.take_events())
 
     def robot_at(self, true_ns: int) -> int:
         return true_ns + ROBOT_OFF_NS

@@ -70,8 +70,8 @@ def test_each_link_is_offered_the_length_of_the_services_datagram(monkeypatch, o
     )
 
     class RecordingEndpoint(Endpoint):
-        def datagrams_to_send(self):
-            out = super().datagrams_to_send()
+        def bodies_to_send(self):
+            out = super().bodies_to_send()
             offered.extend((sender, message) for _, _, (sender, _, _, message) in out)
             return out
 
@@ -157,9 +157,13 @@ def test_a_datagram_replayed_to_another_nodes_port_moves_nothing():
 
 class _ParsingEndpoint(Endpoint):
     """An endpoint that parses every datagram itself, MAC included: what the simulator's
-    shortcut for intact copies (`parsed`) must be indistinguishable from."""
+    shortcut for intact copies (`parsed`, the datagram travelling as its body, unsigned) must
+    be indistinguishable from. Every node signs with the run's key (SIM_KEY), as does this
+    node's codec: it signs such a body as its sender did."""
 
     def receive(self, datagram, addr, now_ns, parsed=None):
+        if parsed is not None:
+            datagram = self.codec.sign(datagram)
         return super().receive(datagram, addr, now_ns, None)
 
 

@@ -18,6 +18,7 @@ All times are the node's own clock, integer nanoseconds. The simulator
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -112,14 +113,22 @@ class Node:
         self._stream_samples: dict[str, tuple[int, int, int, int, int]] = {}
 
     # --- outputs --------------------------------------------------------------
-    def take_outgoing(self) -> list[tuple[str, Message]]:
+    # Both are asked after every input, and most inputs produce nothing: then an empty tuple,
+    # not a new list each time.
+    def take_outgoing(self) -> Sequence[tuple[str, Message]]:
         """The datagrams to send since the last call: (peer, message)."""
-        out, self._outgoing = self._outgoing, []
+        out = self._outgoing
+        if not out:
+            return ()
+        self._outgoing = []
         return out
 
-    def take_events(self) -> list[Event]:
+    def take_events(self) -> Sequence[Event]:
         """The run-log records since the last call, in order."""
-        out, self._events = self._events, []
+        out = self._events
+        if not out:
+            return ()
+        self._events = []
         return out
 
     def next_timer_ns(self) -> int | None:

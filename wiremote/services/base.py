@@ -45,7 +45,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, cast
 
@@ -54,6 +54,7 @@ from netem.proxy import Address, RateLimitedLog
 from wiremote.config.schema import Config
 from wiremote.nodes import events as ev
 from wiremote.nodes.clock import ClockSpec
+from wiremote.nodes.events import Event
 from wiremote.runs import layout
 from wiremote.runs.layout import RX_COLUMNS, TX_COLUMNS
 from wiremote.runs.writer import CsvLog, LogWriteError
@@ -373,7 +374,7 @@ class Service:
         log.exception("dropping a datagram after an internal error")
 
     # --- output ---------------------------------------------------------------------
-    def drain(self, now_ns: int) -> list:
+    def drain(self, now_ns: int) -> Sequence[Event]:
         """Send what the endpoint produced and log its events (returned). Caller holds `lock`.
 
         The endpoint's refusals of datagrams (a Rejected event with a wire reason) go through

@@ -29,7 +29,7 @@ from wiremote.nodes.clock import ClockSpec
 from wiremote.nodes.events import Event
 from wiremote.nodes.node import Node
 from wiremote.topology import LINK_OF, NODES
-from wiremote.wire.codec import INSECURE_KEY, Codec, Message, Parsed
+from wiremote.wire.codec import INSECURE_KEY, MAC_BYTES, Codec, Message, Parsed
 from wiremote.wire.endpoint import Endpoint
 
 __all__ = ["SIM_EPOCH", "SIM_KEY", "LinkRecord", "SimResult", "simulate"]
@@ -116,7 +116,8 @@ def simulate(
 
 
 # A heap entry: (true time, order, _TIMER or _DELIVER, node, (sender, datagram, what it parses
-# to if known) to deliver, or None). `order` breaks ties: equal times run as scheduled.
+# to if known) to deliver, or None). `order` breaks ties: equal times run as scheduled. A copy
+# whose parse is known travels as its datagram's body only (_Run._carry).
 _Entry = tuple[int, int, int, str, tuple[str, bytes, Parsed | None] | None]
 
 
@@ -159,26 +160,21 @@ class _Run:
             self.scheduled[name] = t
             heapq.heappush(self.heap, (t, next(self.order), _TIMER, name, None))
 
-    def _after_input(self, name: str, endpoint: Endpoint, now_ns: int) -> None:
-        """What a node did with an input: its datagrams onto their links, its events kept, its
-        next timer scheduled."""
-        outgoing = endpoint.datagrams_to_send()
-        if outgoing:
-            node_routes = self.routes[name]
-            for peer, datagram, parsed in outgoing:
-                self._carry(node_routes[peer], name, peer, datagram, parsed, now_ns)
-        produced = endpoint.take_events()
-        if self.keep_events:
-            self.events[name].extend(produced)
-        self._schedule(name, endpoint)
-
     def _carry(
-        self, route: _Route, sender: str, peer: str, datagram: bytes, parsed: Parsed, now_ns: int
+        self,
+        route: _Route,
+        sign: Callable[[bytes], bytes],
+        sender: str,
+        peer: str,
+        body: bytes,
+        parsed: Parsed,
+        now_ns: int,
     ) -> None:
-        """One datagram over its link: each copy the model releases onto the heap, recorded."""
+        """One datagram (`body`, which `sign` makes the datagram) over its link: each copy the
+        model releases onto the heap, recorded."""
         submit, link_kinds, record = route
         # The UDP payload, MAC included, is what the proxy's `rate` counts too.
-        releases, dropped = submit(now_ns, len(datagram))
+        releases, dropped = submit(now_ns, len(body) + MAC_BYTES)
         link_kinds.append(type(parsed[3]))
         record.sent_ns.append(now_ns)
         if not releases:
@@ -189,7 +185,9 @@ class _Run:
         # Its arrival is its first intact copy's, as the receiver logs it; a datagram whose every
         # copy is corrupted never arrives (lost, as in real time). Every copy reaches the
         # receiver's endpoint, which refuses a corrupted one (auth) and a duplicate (replay), as
-        # the services do. An intact copy is known to parse to what it was encoded from.
+        # the services do. An intact copy is known to parse to what it was encoded from: it
+        # travels as its body, unsigned (the MAC's value is read only where a receiver checks
+        # it, a corrupted copy, which is signed and then has its bit flipped).
         heap, order, push = self.heap, self.order, heapq.heappush
         arrived_ns = -1
         for at_ns, corrupt_bit in releases:
@@ -197,33 +195,34 @@ class _Run:
                 record.dropped["corrupt"] = record.dropped.get("corrupt", 0) + 1
                 push(
                     heap,
-                    (at_ns, next(order), _DELIVER, peer, (sender, _flipped(datagram, corrupt_bit), None)),
+                    (at_ns, next(order), _DELIVER, peer, (sender, _flipped(sign(body), corrupt_bit), None)),
                 )
                 continue
             if arrived_ns < 0 or at_ns < arrived_ns:
                 arrived_ns = at_ns
-            push(heap, (at_ns, next(order), _DELIVER, peer, (sender, datagram, parsed)))
+            push(heap, (at_ns, next(order), _DELIVER, peer, (sender, body, parsed)))
         record.released_ns.append(arrived_ns)
 
     def until(self, end_ns: int) -> None:
         """Everything that happens up to end_ns (true time), in order."""
-        heap, pop, scheduled, world = self.heap, heapq.heappop, self.scheduled, self.world
-        camera, controller, robot, endpoints = self.camera, self.controller, self.robot, self.endpoints
-        robot_end, camera_end, ctrl_end = endpoints["robot"], endpoints["camera"], endpoints["controller"]
-        to_local = self.to_local
+        heap, pop, push, order = self.heap, heapq.heappop, heapq.heappush, self.order
+        scheduled, world, endpoints = self.scheduled, self.world, self.endpoints
+        camera, controller, robot = self.camera, self.controller, self.robot
+        to_local, to_true, routes, carry = self.to_local, self.to_true, self.routes, self._carry
         robot_local, camera_local, ctrl_local = to_local["robot"], to_local["camera"], to_local["controller"]
-        after_input, truth_rows = self._after_input, self.truth_rows
+        events, keep_events, truth_rows = self.events, self.keep_events, self.truth_rows
         while heap:
             t, _, kind, name, payload = pop(heap)
             if t > end_ns:
                 break
+            endpoint = endpoints[name]
             if kind == _DELIVER:
                 assert payload is not None
                 source, datagram, parsed = payload
-                endpoint = endpoints[name]
                 endpoint.receive(datagram, source, to_local[name](t), parsed)
-                after_input(name, endpoint, t)
-            elif scheduled[name] == t:  # else superseded
+            elif scheduled[name] != t:
+                continue  # superseded
+            else:
                 scheduled[name] = None
                 if name == "robot":
                     if world.robot_timer(robot, t, robot_local(t)):
@@ -231,14 +230,30 @@ class _Run:
                         cmd_left, cmd_right = world.commanded
                         act_left, act_right = world.actual
                         truth_rows.extend((t, x, y, theta, cmd_left, cmd_right, act_left, act_right))
-                    after_input(name, robot_end, t)
                 elif name == "camera":
                     local = camera_local(t)
                     camera.handle_timer(local, world.pose_at(t) if camera.capture_due(local) else None)
-                    after_input(name, camera_end, t)
                 else:
                     controller.handle_timer(ctrl_local(t))
-                    after_input(name, ctrl_end, t)
+            # What the node did with the input: its datagrams onto their links, its events
+            # kept, its next timer scheduled (its clock's deadline in true time). Inline: this
+            # runs after every one of the run's inputs.
+            outgoing = endpoint.bodies_to_send()
+            if outgoing:
+                node_routes = routes[name]
+                for peer, body, parsed in outgoing:
+                    carry(node_routes[peer], endpoint.codec.sign, name, peer, body, parsed, t)
+            produced = endpoint.take_events()
+            if produced and keep_events:
+                events[name].extend(produced)
+            local_due = endpoint.next_timer_ns()
+            if local_due is None:
+                scheduled[name] = None
+            else:
+                due = to_true[name](local_due)
+                if scheduled[name] != due:
+                    scheduled[name] = due
+                    push(heap, (due, next(order), _TIMER, name, None))
 
     def result(self, wall_s: float) -> SimResult:
         for link, record in self.records.items():

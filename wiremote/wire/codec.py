@@ -384,8 +384,7 @@ def encode_body(sender: str, epoch: int, message: Message) -> bytes:
 
 
 def _encode_body(sender: str, epoch: int, stream: str, message: Message) -> bytes:
-    payload = [encode(getattr(message, name)) for name, encode in _ENCODERS[stream]]
-    return _pack([PROTOCOL_VERSION, sender, stream, epoch, message.seq, message.sent_ns, payload])
+    return _BODY_ENCODERS[stream](sender, epoch, message)
 
 
 # The body's msgpack, by msgspec: the same bytes as msgpack.packb (the smallest int and str
@@ -393,6 +392,26 @@ def _encode_body(sender: str, epoch: int, stream: str, message: Message) -> byte
 # the simulator pays for every one. An Encoder keeps no state between calls, and encodes these
 # built-in types in C without releasing the GIL: safe from the robot's two threads.
 _pack: Final = msgspec.msgpack.Encoder().encode
+
+
+def _body_encoder(stream: str) -> Callable[[str, int, Message], bytes]:
+    """The body's encoder for one stream, written out field by field from _ENCODERS, as
+    dataclasses writes a class's __init__: a loop over the fields with getattr costs half as
+    much again per datagram, and the simulator encodes every one."""
+    fields = _ENCODERS[stream]
+    namespace: dict[str, Any] = {"_pack": _pack} | {f"_encode_{i}": enc for i, (_, enc) in enumerate(fields)}
+    payload = ", ".join(f"_encode_{i}(message.{name})" for i, (name, _) in enumerate(fields))
+    exec(  # noqa: S102 - the source is built from the dataclasses' field names only
+        f"def encode(sender, epoch, message):\n"
+        f"    return _pack([{PROTOCOL_VERSION!r}, sender, {stream!r}, epoch, message.seq,"
+        f" message.sent_ns, [{payload}]])\n",
+        namespace,
+    )
+    encoder: Callable[[str, int, Message], bytes] = namespace["encode"]
+    return encoder
+
+
+_BODY_ENCODERS: Final = {stream: _body_encoder(stream) for stream in _ENCODERS}
 
 
 # What a receiver accepts: stream names, or per sender its stream names.
@@ -539,6 +558,11 @@ class Codec:
         self.clocks: Mapping[str, PeerClockView] = clocks if clocks is not None else {}
         self.lifespan_ns = dict(LIFESPAN_NS) | dict(lifespan_ns or {})
         self.lead_ns = {stream: min(LEAD_NS[stream], life) for stream, life in self.lifespan_ns.items()}
+        # Per stream, what the age checks read: (lifespan, lead bound, judged by the clock estimate).
+        self._bounds = {
+            stream: (life, self.lead_ns[stream], stream not in UNCLOCKED_STREAMS)
+            for stream, life in self.lifespan_ns.items()
+        }
         block = (hashlib.sha256(key).digest() if len(key) > _SHA256_BLOCK else key).ljust(
             _SHA256_BLOCK, b"\0"
         )
@@ -567,14 +591,26 @@ class Codec:
 
     def seal(self, message: Message) -> tuple[bytes, Parsed]:
         """The datagram for `message` (as `encode`) and what it parses to at a receiver."""
+        body, parsed = self.seal_body(message)
+        return body + self._mac(body), parsed
+
+    def seal_body(self, message: Message) -> tuple[bytes, Parsed]:
+        """As `seal`, but the datagram's body only: `sign` appends its MAC (MAC_BYTES long).
+        ValueError if the datagram would be over MAX_DATAGRAM_BYTES. The simulator signs only a
+        copy whose bytes a receiver reads (a corrupted one)."""
         stream = STREAM_OF.get(type(message))
         if stream is None:
             raise TypeError(f"not a wire message: {type(message).__name__}")
-        body = _encode_body(self.name, self.epoch, stream, message)
-        data = body + self._mac(body)
-        if len(data) > MAX_DATAGRAM_BYTES:  # local misuse, not remote misbehaviour
-            raise ValueError(f"{type(message).__name__} encodes to {len(data)} bytes > {MAX_DATAGRAM_BYTES}")
-        return data, (self.name, self.epoch, stream, message)
+        body = _BODY_ENCODERS[stream](self.name, self.epoch, message)
+        if len(body) + MAC_BYTES > MAX_DATAGRAM_BYTES:  # local misuse, not remote misbehaviour
+            raise ValueError(
+                f"{type(message).__name__} encodes to {len(body) + MAC_BYTES} bytes > {MAX_DATAGRAM_BYTES}"
+            )
+        return body, (self.name, self.epoch, stream, message)
+
+    def sign(self, body: bytes) -> bytes:
+        """The datagram of a body from `seal_body`: the body and its MAC."""
+        return body + self._mac(body)
 
     def decode(
         self,
@@ -639,25 +675,27 @@ class Codec:
             state = peer.previous_streams.get(stream) if epoch == peer.previous_epoch else None
         if state is None:
             state = _StreamState(epoch)  # committed below, once everything has passed
+        window = state.window
         window_anew = False
-        if not state.window.check(seq):
+        if seq > window.highest:  # most datagrams: the newest of their stream (ReplayWindow.check)
+            if state.window_floor_sent_ns is not None and sent_ns <= state.window_floor_sent_ns:
+                raise ProtocolError("replay", f"{sender}/{stream} seq {seq}, sent before its window began")
+        elif not window.check(seq):
             # Older than the window yet sent after everything accepted: no replay (a replayed
             # datagram was sent before the newest), but a window whose top was implausible (a
             # peer's seq jump): it starts anew here rather than lock the sender out.
             window_anew = (
-                state.window.behind(seq)
-                and state.newest_sent_ns is not None
-                and sent_ns > state.newest_sent_ns
+                window.behind(seq) and state.newest_sent_ns is not None and sent_ns > state.newest_sent_ns
             )
             if not window_anew:
                 raise ProtocolError("replay", f"{sender}/{stream} seq {seq}")
         elif state.window_floor_sent_ns is not None and sent_ns <= state.window_floor_sent_ns:
             raise ProtocolError("replay", f"{sender}/{stream} seq {seq}, sent before its window began")
-        lifespan = self.lifespan_ns[stream]
+        lifespan, lead_bound, judged_by_clock = self._bounds[stream]
         newest_sent_ns = state.newest_sent_ns
         clock = self.clocks.get(sender)
         # A restarted peer may run another clock: the old estimate cannot judge its age.
-        clocked = stream not in UNCLOCKED_STREAMS and clock is not None and clock.synced and not switching
+        clocked = judged_by_clock and clock is not None and clock.synced and not switching
         if newest_sent_ns is not None and sent_ns < newest_sent_ns - lifespan:
             if clocked and clock.to_local(newest_sent_ns) - now_ns > lifespan:  # type: ignore[union-attr]
                 newest_sent_ns = None  # a newest time beyond belief (taken before the clock was known)
@@ -672,22 +710,22 @@ class Codec:
                 raise ProtocolError("stale", f"{sender}/{stream} {age} ns old")
             if -age > lifespan:  # a time this far ahead would make every real message stale
                 raise ProtocolError("stale", f"{sender}/{stream} {-age} ns ahead of the sender's clock")
-        lead_bound = self.lead_ns[stream]
         lead = sent_ns - now_ns
-        if state.lead_ref_ns is not None and state.accepted_now_ns is not None:
+        lead_ref_ns = state.lead_ref_ns
+        if lead_ref_ns is not None and state.accepted_now_ns is not None:
             lead_bound += max(0, now_ns - state.accepted_now_ns) // LEAD_GROWTH_DIVISOR
-            if lead > state.lead_ref_ns + lead_bound:
+            if lead > lead_ref_ns + lead_bound:
                 raise ProtocolError(
-                    "stale", f"{sender}/{stream} {lead - state.lead_ref_ns} ns ahead of the sender's clock"
+                    "stale", f"{sender}/{stream} {lead - lead_ref_ns} ns ahead of the sender's clock"
                 )
         if window_anew:
-            state.window.restart(seq)
+            window.restart(seq)
             state.window_floor_sent_ns = state.newest_sent_ns
         else:
-            state.window.accept(seq)
+            window.accept(seq)
         if newest_sent_ns is None or sent_ns > newest_sent_ns:
             state.newest_sent_ns = sent_ns
-        if state.lead_ref_ns is None or lead > state.lead_ref_ns:
+        if lead_ref_ns is None or lead > lead_ref_ns:
             state.lead_ref_ns = lead
         state.accepted_now_ns = now_ns
         if peer is None:

@@ -5,6 +5,7 @@ In the manner of aioquic's QuicConnection, bytes and times go in, bytes and time
     receive(datagram, addr, now_ns)   a datagram as it arrived, from where, when (the node's clock)
     handle_timer(now_ns, ...)         the timer it asked for fired
     datagrams_to_send()               [(peer, datagram, (sender, epoch, stream, message))] to send
+    bodies_to_send()                  the same, the datagrams' bodies (Codec.sign adds the MAC)
     next_timer_ns()                   when it next wants handle_timer (None: never)
     take_events()                     the run log's records, rejections among them, in order
 
@@ -25,7 +26,7 @@ refuse the same datagrams for the same reasons.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 
 from wiremote.nodes import events as ev
 from wiremote.nodes.events import Event
@@ -110,16 +111,24 @@ class Endpoint:
         self.addresses[sender] = addr
         self._events.append(ev.PeerMoved(now_ns, sender, _address_text(addr), _address_text(known)))
 
-    def datagrams_to_send(self) -> list[tuple[str, bytes, Parsed]]:
+    def datagrams_to_send(self) -> Sequence[tuple[str, bytes, Parsed]]:
         """What the node sent since the last call: (peer, its datagram, what that carries:
         sender, epoch, stream, message)."""
         outgoing = self.node.take_outgoing()
         if not outgoing:  # most calls: the simulator asks after every input
-            return []
+            return ()
         seal = self.codec.seal
         return [(peer, *seal(message)) for peer, message in outgoing]
 
-    def take_events(self) -> list[Event]:
+    def bodies_to_send(self) -> Sequence[tuple[str, bytes, Parsed]]:
+        """As datagrams_to_send, each datagram's body without its MAC (Codec.sign appends it)."""
+        outgoing = self.node.take_outgoing()
+        if not outgoing:
+            return ()
+        seal_body = self.codec.seal_body
+        return [(peer, *seal_body(message)) for peer, message in outgoing]
+
+    def take_events(self) -> Sequence[Event]:
         """The records since the last call, in the order they happened."""
         if not self._events:
             return self.node.take_events()
