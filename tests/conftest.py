@@ -1,5 +1,5 @@
-"""Suite-wide test policy: netem's (netem/tests/conftest.py: the hypothesis profiles, the real-time
-tests' reruns), for every test here too."""
+"""Suite-wide test policy: netem's (netem/tests/conftest.py: the hypothesis profiles, no reruns),
+for every test here too."""
 
-from netem.tests.conftest import pytest_collection_modifyitems  # noqa: F401  (a hook, for every test)
+import netem.tests.conftest  # noqa: F401  (loads the hypothesis profile, for every test)
 from tests.scenarios import sim  # noqa: F401  (the `sim` fixture, for every test package)
