@@ -131,17 +131,16 @@ def main() -> None:
         goal += f"; with the compiled build: {compiled_verdict} ({compiled_speed:.0f}×)"
     print(goal + ".")
     print(
-        "\nWhere the time goes (cProfile of the pure tree): the simulator carries every datagram as"
-        " the services' bytes (encoded, with its HMAC, and checked by the receiver's endpoint:"
-        " stream, epoch, replay window, staleness), which is what the reference did not do; that"
-        " wire work is about 1.6-1.8 s of the whole process in both builds here (sealing a"
-        " datagram ≈ 4-8 µs: the msgpack body and the HMAC; accepting one ≈ 3 µs), since the"
-        " compiled build speeds the Python around the codec, not msgpack or the hash. An intact"
-        " copy reaches its receiver with the message it was encoded from, so the MAC and the"
-        " msgpack parse run only for corrupted copies (tests/sim/test_wire_in_sim.py shows the"
-        " run is the same when every datagram is parsed). The rest is as before: imports ≈ 0.12 s,"
-        " the summary ≈ 0.15 s, the event loop's interpreter work (allocating tuples, floats and"
-        " records, attribute and dict look-ups) and the nodes' steps."
+        "\nWhere the time goes (a sampling profile, py-spy, of the pure tree's loop, 3 × 120 simulated"
+        " s): the nodes' steps and the world about 68%, the event loop 10%, the link models 5.5%,"
+        " and the wire about 16%: encoding each datagram's body (msgpack, 7.5%) and the"
+        " receiver's checks (stream, epoch, replay window, lead and age against its clock"
+        " estimates, 8.5%), which is what the reference did not do. An intact copy travels as its"
+        " body and reaches its receiver with the message it was encoded from, so the MAC and the"
+        " msgpack parse run only for a corrupted copy (tests/sim/test_wire_in_sim.py shows the"
+        " run is the same when every datagram is signed and parsed). The compiled build speeds"
+        " the Python around the codec, not msgpack or the hash. Outside the loop: imports ≈ 0.12"
+        " s, the summary ≈ 0.15 s."
     )
 
 

@@ -750,7 +750,7 @@ def test_at_cut_3_the_robot_runs_step_4_from_the_controllers_progress():
     c.handle_message("camera", Observation(0, capture, capture, *OBSERVED), 35 * MS)
     c.handle_timer(35 * MS)
     (_, stage0), *_ = c.take_outgoing()
-    (_, _, predicted_left, predicted_right) = c._pending[-1]  # what the controller predicts from
+    (_, _, predicted_left, predicted_right, _) = c._pending[-1]  # what the controller predicts from
     r.pipeline.selector.progress_mm = 150.0  # drifted: its own step 4 would aim 150 mm further on
     r.handle_message("controller", stage0, p.robot_at(37 * MS))
     r.handle_timer(p.robot_at(40 * MS))

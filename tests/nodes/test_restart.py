@@ -73,7 +73,7 @@ def test_a_new_controller_selects_from_the_robots_pose(cut):
             path.point_at(ROBOT_AT_MM + 40.0), abs=2.0
         )
     # The command the controller derives (cut 5: sends) goes forwards on both wheels.
-    left, right = c._pending[-1][2:]
+    left, right = c._pending[-1][2:4]
     assert left > 0 and right > 0
     if cut == 5:
         wheels = cast(WheelCommand, stage)

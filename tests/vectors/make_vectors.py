@@ -29,6 +29,7 @@ from wiremote.nodes.messages import (
     AppliedCommand,
     ModelledPose,
     Observation,
+    PlannedWheelCommand,
     PoseEstimate,
     PredictedPose,
     RelayedObservation,
@@ -72,6 +73,8 @@ VALID = [
      TargetedPose(11, 2_040_000_000, 2_043_000_000, 131.5, -37.0, 0.81, 160.0, -10.5, SLIP_LEFT, SLIP_RIGHT)),
     ("wheel_command", "controller", "robot", WheelCommand(12, 2_050_000_000, 250.5, 271.0)),
     ("wheel_command_rotate", "controller", "robot", WheelCommand(13, 2_060_000_000, -27.5, 27.5)),
+    ("planned_wheel_command", "controller", "robot",
+     PlannedWheelCommand(14, 2_070_000_000, 2_083_000_000, 131.5, -37.0, 0.81, 250.5, 271.0)),
     ("status", "robot", "controller", RobotStatus(
         300, 3_000_000_000,
         (AppliedCommand(-1, 2_700_000_000, 0.0, 0.0), AppliedCommand(12, 2_990_000_000, 250.5, 271.0)),

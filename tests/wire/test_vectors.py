@@ -38,6 +38,7 @@ PAYLOAD = {
     "predicted_pose": ["act_ns", *POSE, "progress_mm", *SLIP],
     "targeted_pose": ["act_ns", *POSE, "target_x_mm", "target_y_mm", *SLIP],
     "wheel_command": ["left_mm_s", "right_mm_s"],
+    "planned_wheel_command": ["act_ns", *POSE, "left_mm_s", "right_mm_s"],
     "status": ["applied", "echo_seqs", "echo_received_ns"],
     "status_echo": ["echo_seqs", "echo_delay_ns"],
     "sync_request": [],

@@ -8,7 +8,7 @@ import numpy as np
 
 from wiremote.model.trajectory import ReferencePath
 from wiremote.nodes import events as ev
-from wiremote.nodes.cuts import STAGE_MESSAGES
+from wiremote.nodes.cuts import STAGE_MESSAGE_TYPES
 from wiremote.nodes.pipeline import Placement
 
 __all__ = [
@@ -25,7 +25,7 @@ __all__ = [
     "sender_summary",
 ]
 
-STAGE_NAMES = {cls.__name__ for cls in STAGE_MESSAGES}
+STAGE_NAMES = {cls.__name__ for cls in STAGE_MESSAGE_TYPES}
 REJECT_REASONS = ("malformed", "auth", "replay", "stale")
 
 

@@ -120,7 +120,7 @@ def clock_spec(c: Config, node: str) -> ClockSpec:
 
 def _common(c: Config) -> dict:
     return dict(
-        placement=Placement.parse(c["placement.architecture"]),
+        placement=Placement.parse(c["placement.architecture"], c["control.act_at"]),
         robot=robot_params(c),
         gains=control_gains(c),
         path=path(c),
@@ -192,6 +192,7 @@ def controller_node(c: Config, start_ns: int) -> ControllerNode:
             c["controller.predicted_delay_ms"],
             c["controller.delay_gain"],
             c["controller.applied_feedback"],
+            c["control.plan_delay_quantile"],
         ),
         strategy=strategy(c),
         start_ns=start_ns,

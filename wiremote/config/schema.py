@@ -21,7 +21,8 @@ from netem import ProfileError, parse_profile
 from netem.profile import propagation, render_profile
 from netem.traces import InputFileError, one_line, read_bounded_text
 from wiremote.model.slip import MAX_BINS
-from wiremote.nodes.node import MAX_OBSERVATION_AGE_MS
+from wiremote.nodes.cuts import ACT_AT
+from wiremote.nodes.node import MAX_OBSERVATION_AGE_MS, PLAN_DELAY_SAMPLES
 from wiremote.topology import FORWARD_LINKS, FORWARD_OF, REVERSE_OF
 
 __all__ = [
@@ -405,6 +406,21 @@ SCHEMA: dict[str, Key] = {
         "sensing watchdog: stop commanding motion while the newest observation is older (ms, in the "
         "deciding node's clock; 0: off); default 250 = the camera link's 133 ms + 3.5 frames at 30 fps, "
         "raise it with the camera link's delay",
+    ),
+    "control.act_at": Key(
+        "arrival",
+        choice(*ACT_AT),
+        "when the robot acts on a stage message at cuts 3-5: arrival (its first tick after it "
+        "comes), or planned, a playout buffer (held until the time the controller planned it for, "
+        "at once if late; the controller then plans for control.plan_delay_quantile of the link's "
+        "delay, and cut 5 sends planned_wheel_command)",
+    ),
+    "control.plan_delay_quantile": Key(
+        0.95,
+        number(0, 1),
+        "with control.act_at = planned: the quantile of the measured one-way delays of the stage "
+        f"stream (the newest {PLAN_DELAY_SAMPLES}) that the controller plans for; the stages slower than it "
+        "act on arrival",
     ),
     "camera.fps": Key(30.0, number(0.1, 1000), "camera frame rate (frames/s)"),
     "camera.position_noise_mm": Key(0.5, number(0, 1000), "sd of each measured coordinate (mm)"),

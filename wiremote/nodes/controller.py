@@ -21,6 +21,7 @@ from wiremote.nodes.node import (
     MAX_OBSERVATION_AGE_MS,
     STOP,
     DelayPredictor,
+    DelayQuantile,
     LearnerParams,
     Node,
     SyncParams,
@@ -71,6 +72,11 @@ class ControllerNode(Node):
         self.strategy = strategy
         self.delay_predictor = delay_predictor
         self.predicted_delay_ns = int(delay_predictor.initial_ms * 1e6)
+        # control.act_at = planned: the robot holds each stage until its act time, which is
+        # planned for a quantile of the stage stream's one-way delays (the echoes' arrivals: what
+        # the link took, not what the robot's holding made of it), not for their mean.
+        self._plans = row.holds_until_planned
+        self._stage_delays = DelayQuantile(delay_predictor.plan_quantile)
         # Every step's object, from the row; its history is what the robot reported, in our clock.
         # Its sensing watchdog is on where the stage message carries no observation (cuts 3-5).
         self.pipeline = Pipeline.for_side(
@@ -81,8 +87,8 @@ class ControllerNode(Node):
         self._last_applied_robot_ns = -1
         # Commands sent (cut 5) or that the robot will take from a stage message (cuts 3, 4),
         # not yet reported applied:
-        # (seq, sent_ns, left, right).
-        self._pending: deque[tuple[int, int, float, float]] = deque()
+        # (seq, sent_ns, left, right, act_ns planned for it).
+        self._pending: deque[tuple[int, int, float, float, int]] = deque()
         self._sent_ns: dict[int, int] = {}
         self._latest: tuple[int, int, Pose] | None = None  # (obs_seq, capture in our clock, pose)
         self._newest_obs_sent_ns: int | None = None  # the camera's clock: the order it sent them in
@@ -159,7 +165,11 @@ class ControllerNode(Node):
             if sent is not None:
                 self._stream_exchange("robot", sent, received_ns, status.sent_ns, now_ns)
                 if synced:
-                    self.strategy.on_echo(echo_seq, clock.to_local(received_ns) - sent, now_ns)
+                    one_way_ns = clock.to_local(received_ns) - sent
+                    self.strategy.on_echo(echo_seq, one_way_ns, now_ns)
+                    if self._plans:
+                        self._stage_delays.add(one_way_ns)
+                        self.predicted_delay_ns = self._stage_delays.value_ns()  # type: ignore[assignment]
         if not synced:
             return
         if self._stream_due_ns is not None and status.echo_seqs:
@@ -185,7 +195,7 @@ class ControllerNode(Node):
                 self._events.append(
                     ev.StreamDelay(now_ns, applied.source_seq, delay, self.predicted_delay_ns)
                 )
-                if self.delay_predictor.kind == "ewma":
+                if self.delay_predictor.kind == "ewma" and not self._plans:
                     self.predicted_delay_ns += int(
                         self.delay_predictor.gain * (delay - self.predicted_delay_ns)
                     )
@@ -235,7 +245,10 @@ class ControllerNode(Node):
             parts["slip"] = steps.model.snapshot()
         if self._predicts:
             act_ns = now_ns + self.predicted_delay_ns
-            assumed = [(sent + self.predicted_delay_ns, (l, r)) for _, sent, l, r in self._pending]
+            if self._plans:  # the robot holds each until its planned time
+                assumed = [(act, (l, r)) for _, _, l, r, act in self._pending]
+            else:
+                assumed = [(sent + self.predicted_delay_ns, (l, r)) for _, sent, l, r, _ in self._pending]
             # Reported history is final up to the last status; pending commands are assumptions.
             settled = self.history_known_until_ns if self.delay_predictor.feedback else -1
             pose = steps.predictor.predict(
@@ -257,7 +270,7 @@ class ControllerNode(Node):
             if self._commands:
                 parts["wheels"] = wheels
             if self.delay_predictor.feedback or not self._commands:
-                self._pending.append((seq, now_ns, left, right))
+                self._pending.append((seq, now_ns, left, right, act_ns))
             else:
                 # Assumed to act after the predicted delay, and never corrected.
                 steps.history.add(act_ns, left, right)

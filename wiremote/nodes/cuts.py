@@ -15,10 +15,17 @@ node does differently per cut follows from its row of `CUTS`:
 A stage message is (seq, sent_ns, *parts): each part a run of its fields, in
 order (`STAGE_PARTS`, declared once as the parts' Protocols in wiremote.nodes.messages,
 whose stage messages name their parts), so a node builds and reads it from the row alone.
+
+With control.act_at = planned (`PLANNED_CUTS`, a playout buffer), the robot at cuts 3-5
+holds each stage message until the time the controller planned it to act (the
+prediction's `act_ns`, in the controller's clock, which the robot then estimates: it
+synchronises with the controller), and cut 5 sends PlannedWheelCommand, its wheels with
+the prediction they were computed for.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Final
 
@@ -26,6 +33,7 @@ from wiremote.nodes.messages import (
     PART_FIELDS,
     STAGE_MESSAGE_PARTS,
     ModelledPose,
+    PlannedWheelCommand,
     PoseEstimate,
     PredictedPose,
     RelayedObservation,
@@ -34,10 +42,24 @@ from wiremote.nodes.messages import (
     WheelCommand,
 )
 
-__all__ = ["ARCHITECTURES", "CUTS", "STAGE_MESSAGES", "STAGE_PARTS", "STEPS", "Cut", "Placement"]
+__all__ = [
+    "ACT_AT",
+    "ARCHITECTURES",
+    "CUTS",
+    "PLANNED_CUTS",
+    "STAGE_MESSAGES",
+    "STAGE_MESSAGE_TYPES",
+    "STAGE_PARTS",
+    "STEPS",
+    "Cut",
+    "Placement",
+]
 
 STEPS: Final = ("estimate", "error_model", "predict", "target", "control")
 ARCHITECTURES: Final = {"robot": 0, "controller": 5}
+# When the robot acts on a stage message (control.act_at): at its first tick after the message
+# arrives, or at the tick nearest the time the controller planned it for (cuts 3-5).
+ACT_AT: Final = ("arrival", "planned")
 
 # The fields of each part of a stage message, after (seq, sent_ns), by part (their Protocols:
 # CarriesObservation, ...): the camera's observation, step 3's pose for the time the robot will
@@ -61,6 +83,8 @@ class Cut:
     # stage message carries an observation.
     controller_syncs_with: tuple[str, ...]
     robot_syncs_with: tuple[str, ...]
+    # The robot holds each stage message until its prediction's act_ns (PLANNED_CUTS).
+    holds_until_planned: bool = False
 
     @property
     def stage_parts(self) -> tuple[str, ...]:
@@ -116,27 +140,47 @@ CUTS: Final = (
 )
 
 
+# control.act_at = planned: the rows of cuts 3-5 hold each stage message until its act time,
+# which the robot reads in the controller's clock; cut 5's message carries it.
+PLANNED_CUTS: Final = CUTS[:3] + tuple(
+    dataclasses.replace(
+        row,
+        robot_syncs_with=("controller",),
+        holds_until_planned=True,
+        stage_message=PlannedWheelCommand if row.stage_message is WheelCommand else row.stage_message,
+    )
+    for row in CUTS[3:]
+)
+
 # The stage message of each cut, indexed by cut (CUTS' column, for its readers by type).
 STAGE_MESSAGES: Final[tuple[type[StageMessage], ...]] = tuple(row.stage_message for row in CUTS)
+# Every stage message, of either table.
+STAGE_MESSAGE_TYPES: Final[tuple[type[StageMessage], ...]] = (*STAGE_MESSAGES, PlannedWheelCommand)
 
 
 @dataclass(frozen=True)
 class Placement:
-    """Where the pipeline is cut: the controller runs steps 1..cut, the robot cut+1..5."""
+    """Where the pipeline is cut: the controller runs steps 1..cut, the robot cut+1..5; and
+    when the robot acts on a stage message (`act_at`, one of ACT_AT)."""
 
     cut: int
+    act_at: str = "arrival"
 
     def __post_init__(self) -> None:
         if not 0 <= self.cut <= 5:
             raise ValueError(f"a cut index is 0..5, got {self.cut}")
+        if self.act_at not in ACT_AT:
+            raise ValueError(f"expected act_at to be one of {', '.join(ACT_AT)}, got {self.act_at!r}")
 
     @classmethod
-    def parse(cls, value: str | int) -> Placement:
+    def parse(cls, value: str | int, act_at: str = "arrival") -> Placement:
         """'controller', 'robot' or a cut index 0..5 (an int or its digits)."""
         if isinstance(value, str) and value in ARCHITECTURES:
-            return cls(ARCHITECTURES[value])
+            return cls(ARCHITECTURES[value], act_at)
+        if act_at not in ACT_AT:
+            return cls(0, act_at)  # raises, naming act_at
         try:
-            return cls(int(value))
+            return cls(int(value), act_at)
         except (TypeError, ValueError):
             raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}") from None
 
@@ -150,10 +194,10 @@ class Placement:
 
     @property
     def row(self) -> Cut:
-        """This cut's row of CUTS."""
-        return CUTS[self.cut]
+        """This cut's row of CUTS (of PLANNED_CUTS with act_at = planned)."""
+        return (PLANNED_CUTS if self.act_at == "planned" else CUTS)[self.cut]
 
     @property
     def stage_message(self) -> type[StageMessage]:
         """The message type that crosses the wireless link."""
-        return CUTS[self.cut].stage_message
+        return self.row.stage_message

@@ -5,8 +5,9 @@ sender's clock at sending, integer nanoseconds. A stream is the message's type.
 Times inside a message are in its sender's clock unless a field says otherwise;
 the receiver converts them into its own at the boundary (wiremote.nodes.clock).
 
-The six stage messages are what crosses the wireless link at each placement cut:
-the controller runs steps 1..k and sends what step k produced. Each is built here
+The stage messages are what crosses the wireless link at each placement cut: the
+controller runs steps 1..k and sends what step k produced (one per cut, and at cut 5
+a second that says when to act, for control.act_at = planned). Each is built here
 from the parts it carries (below); wiremote.nodes.cuts says which cut sends which.
 """
 
@@ -28,6 +29,7 @@ __all__ = [
     "ModelledPose",
     "PART_FIELDS",
     "PART_PROTOCOLS",
+    "PlannedWheelCommand",
     "STAGE_MESSAGE_PARTS",
     "Observation",
     "PoseEstimate",
@@ -59,7 +61,7 @@ class Observation:
 # --- stage messages, controller → robot --------------------------------------------
 # A stage message is (seq, sent_ns, *parts): each part a run of typed fields. The parts are
 # declared once, as the Protocols below (a part's fields are its read-only properties, in
-# order, with their types); the six stage messages are built from them, one line each, and the
+# order, with their types); the stage messages are built from them, one line each, and the
 # codec, PROTOCOL.md's table (tests/wire/test_vectors.py) and the cut table read them from there.
 
 
@@ -234,8 +236,14 @@ TargetedPose = _stage_message(
 WheelCommand = _stage_message(
     "WheelCommand", ("wheels",), "Cut 5 (architecture `controller`): commanded wheel speeds v'."
 )
+PlannedWheelCommand = _stage_message(
+    "PlannedWheelCommand",
+    ("prediction", "wheels"),
+    "Cut 5 with control.act_at = planned: the wheel speeds, and the pose step 3 predicted for"
+    " `act_ns`, the time they were planned to act (the robot holds them until then).",
+)
 
-# Any stage message: what the controller sends the robot at some cut (one of the six above).
+# Any stage message: what the controller sends the robot at some cut (one of those above).
 StageMessage: TypeAlias = Stamped
 
 

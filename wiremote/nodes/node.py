@@ -18,6 +18,9 @@ All times are the node's own clock, integer nanoseconds. The simulator
 
 from __future__ import annotations
 
+import bisect
+import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -38,6 +41,7 @@ __all__ = [
     "STOP",
     "CameraParams",
     "DelayPredictor",
+    "DelayQuantile",
     "LearnerParams",
     "Node",
     "SyncParams",
@@ -52,6 +56,10 @@ MAX_ECHOES_PER_STATUS: Final = 16
 # Sync requests waiting for their replies, per peer: a sync lifespan's worth at the shortest
 # interval (1 ms, config sync.*_interval_ms), a bound on memory, never reached otherwise.
 MAX_PENDING_SYNC: Final = 2048
+# The one-way delays of the stage stream a planned act time is taken from (control.act_at =
+# planned): the newest 256, 2.6 s at the default 10 ms period, long enough for a 0.95 quantile
+# to rest on a dozen samples above it, short enough to follow a link that changes.
+PLAN_DELAY_SAMPLES: Final = 256
 
 
 @dataclass(frozen=True)
@@ -93,6 +101,35 @@ class DelayPredictor:
     # acted. Off, the controller relies on its own send log shifted by the
     # predicted delay alone (the source study's architecture 1, literally).
     feedback: bool
+    # With control.act_at = planned: the quantile of the measured one-way delays planned for.
+    plan_quantile: float
+
+
+class DelayQuantile:
+    """A quantile of the newest `samples` delays: the smallest delay with at least that fraction
+    of them at or below it (a sorted copy kept as they come and go, bisect-cheap at this size)."""
+
+    def __init__(self, quantile: float, samples: int = PLAN_DELAY_SAMPLES):
+        if not 0.0 <= quantile <= 1.0:
+            raise ValueError(f"a quantile is within [0, 1], got {quantile}")
+        self.quantile = quantile
+        self.samples = samples
+        self._arrived: deque[int] = deque()
+        self._sorted: list[int] = []
+
+    def add(self, delay_ns: int) -> None:
+        """One more delay, ns; the oldest leaves beyond `samples`."""
+        self._arrived.append(delay_ns)
+        bisect.insort(self._sorted, delay_ns)
+        if len(self._arrived) > self.samples:
+            del self._sorted[bisect.bisect_left(self._sorted, self._arrived.popleft())]
+
+    def value_ns(self) -> int | None:
+        """The quantile, ns; None before the first delay."""
+        n = len(self._sorted)
+        if n == 0:
+            return None
+        return self._sorted[min(n - 1, max(0, math.ceil(self.quantile * n) - 1))]
 
 
 class Node:

@@ -40,7 +40,11 @@ from wiremote.nodes.node import (
 from wiremote.nodes.pipeline import Pipeline
 from wiremote.nodes.strategies import SendStrategy
 
-__all__ = ["CONTROL_STATES", "RobotNode", "next_control_state"]
+__all__ = ["CONTROL_STATES", "MAX_HELD_STAGES", "RobotNode", "next_control_state"]
+
+# Stage messages held for their act time at most (control.act_at = planned): 64 at the shortest
+# stage period (1 ms) is longer than any plan a link's delay calls for; the oldest then goes.
+MAX_HELD_STAGES = 64
 
 # The robot's control state at each tick, in the manner of h11's _state.py: a table, not flags.
 #   no_input         nothing received yet: the wheels stand, silently
@@ -104,8 +108,14 @@ class RobotNode(Node):
         # The row, read once (these run on every message and tick).
         self._takes_observation = row.carries("observation")
         self._takes_slip = row.carries("slip")
-        self._takes_prediction = row.carries("prediction")
         self._takes_progress = row.carries("progress")
+        self._takes_wheels = row.carries("wheels")
+        # control.act_at = planned (a playout buffer): a stage message waits here until its act
+        # time, the prediction's act_ns in the controller's clock, read in ours (this row
+        # synchronises with the controller); at most the command timeout after it came, so that
+        # no time far ahead holds the wheels on an old command while input keeps coming.
+        self._holds = row.holds_until_planned
+        self._held: deque[tuple[int, StageMessage]] = deque(maxlen=MAX_HELD_STAGES)  # (came, message)
         self._runs_predict = row.robot_runs("predict")
         self._runs_target = row.robot_runs("target")
         self._acts_every_tick = row.robot_acts_every_tick
@@ -178,12 +188,38 @@ class RobotNode(Node):
                 return
         if self._takes_observation and not self._take_observation(message, now_ns):
             return
-        if self._takes_slip:
-            self.pipeline.model.load(left, right)
-        self._latest, self._latest_fresh = message, True
+        if self._holds:
+            self._held.append((now_ns, message))
+        else:
+            self._take_stage(message)
         self._newest_stage_sent_ns = message.sent_ns
         self._last_input_ns = now_ns
         self._echo(message.seq, now_ns)
+
+    def _take_stage(self, message: StageMessage) -> None:
+        """The stage message steps k+1..5 act on next (its slip model with it)."""
+        if self._takes_slip:
+            slip = cast(CarriesSlip, message)
+            self.pipeline.model.load(slip.slip_left_mm_s, slip.slip_right_mm_s)
+        self._latest, self._latest_fresh = message, True
+
+    def _release_held(self, now_ns: int) -> None:
+        """The held stage messages due by this tick (the one nearest their act time, or later)
+        taken in order: the newest of them is acted on, the ones before it are superseded. Before
+        the controller's clock is known, a message is due as it comes."""
+        clock = self.peer_clocks["controller"]
+        half_tick = self.tick_ns // 2
+        held = self._held
+        while held:
+            came_ns, message = held[0]
+            if clock.synced:
+                due_ns = min(
+                    clock.to_local(cast(CarriesPrediction, message).act_ns), came_ns + self.timeout_ns
+                )
+                if due_ns - half_tick > now_ns:
+                    return
+            held.popleft()
+            self._take_stage(message)
 
     def _take_observation(self, message: StageMessage, now_ns: int) -> bool:
         """Steps 1..k on the observation a stage message carries; False: nothing new to act on."""
@@ -251,6 +287,8 @@ class RobotNode(Node):
         was_stopped = _WATCHDOG_STOPPED[self.control_state]
         if not timed_out and was_stopped:
             self._events.append(ev.Watchdog(now_ns, 0, int(silence)))  # logged before the sensing check's
+        if self._held:
+            self._release_held(now_ns)
         # The sensing check logs its own event, and only runs while input comes.
         estimate = self._estimate
         stale = (
@@ -296,18 +334,18 @@ class RobotNode(Node):
         # that came with it when the robot predicts.
         message = self._latest
         assert message is not None
+        if self._takes_wheels:
+            wheels = cast(CarriesWheels, message)
+            return self._saturated(wheels.left_mm_s, wheels.right_mm_s, message.seq, now_ns), message.seq
         if self._runs_predict:
             # From the capture to now with the commands we know we applied: our history is final.
             assert self._estimate is not None
             capture_ns, pose = self._estimate
             steps = self.pipeline
             pose = steps.predictor.predict(capture_ns, pose, now_ns, steps.history, steps.model, now_ns)
-        elif self._takes_prediction:
+        else:  # the prediction the stage message carries
             predicted = cast(CarriesPrediction, message)
             pose = Pose(predicted.x_mm, predicted.y_mm, predicted.theta_rad)
-        else:
-            wheels = cast(CarriesWheels, message)
-            return self._saturated(wheels.left_mm_s, wheels.right_mm_s, message.seq, now_ns), message.seq
         if self._runs_target:
             if self._takes_progress:
                 # Step 4 from the controller's progress, as the controller ran it on this pose: the

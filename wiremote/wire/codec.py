@@ -70,12 +70,13 @@ import msgpack
 import msgspec
 
 from wiremote.model.slip import MAX_BINS  # entries of a slip-model tuple
-from wiremote.nodes.cuts import STAGE_MESSAGES
+from wiremote.nodes.cuts import STAGE_MESSAGE_TYPES
 from wiremote.nodes.messages import (
     SYNC_LIFESPAN_NS,
     AppliedCommand,
     ModelledPose,
     Observation,
+    PlannedWheelCommand,
     PoseEstimate,
     PredictedPose,
     RelayedObservation,
@@ -172,6 +173,7 @@ STREAMS: Final[dict[str, type[Any]]] = {
     "predicted_pose": PredictedPose,
     "targeted_pose": TargetedPose,
     "wheel_command": WheelCommand,
+    "planned_wheel_command": PlannedWheelCommand,
     "status": RobotStatus,
     "status_echo": StatusEcho,
     "sync_request": SyncRequest,
@@ -184,8 +186,8 @@ SYNC_STREAMS: Final = frozenset({"sync_request", "sync_reply"})
 UNCLOCKED_STREAMS: Final = SYNC_STREAMS | {"truth"}
 # What crosses the network under study; `truth` has its own port.
 NETWORK_STREAMS: Final = frozenset(STREAMS) - {"truth"}
-# The stage stream's message types, one per cut (wiremote.nodes.cuts).
-STAGE_STREAMS: Final = frozenset(STREAM_OF[cls] for cls in STAGE_MESSAGES)
+# The stage stream's message types: one per cut, and cut 5's planned one (wiremote.nodes.cuts).
+STAGE_STREAMS: Final = frozenset(STREAM_OF[cls] for cls in STAGE_MESSAGE_TYPES)
 # Which streams each sender sends to each receiver (the services' links, every cut): a datagram
 # of another stream, or from a sender with no link to the receiver, is refused as "malformed"
 # (not carried here), so that one authentic datagram replayed to the wrong port moves nothing.
