@@ -127,6 +127,28 @@ SWEEPS = {
             tuple(SQUARE),
             10,
         ),
+        # The playout buffer (control.act_at): the controller-side cuts, held until planned or not,
+        # with cut 0 (the robot architecture, which the setting does not change) beside them.
+        Sweep(
+            "playout-square",
+            (
+                "placement.architecture=0,3,4,5",
+                "control.act_at=arrival,planned",
+                f"links.controller_robot={toml_list(CUT_LINKS)}",
+            ),
+            tuple(SQUARE),
+            10,
+        ),
+        Sweep(
+            "playout-figure8",
+            (
+                "placement.architecture=0,3,4,5",
+                "control.act_at=arrival,planned",
+                f"links.controller_robot={toml_list(CUT_LINKS)}",
+            ),
+            (),
+            10,
+        ),
         # Send strategies on a capacity-limited wireless link, each stream in turn, both architectures.
         Sweep(
             "strategies-stage",
@@ -348,6 +370,37 @@ def cuts_table() -> str:
     return table(header, body) + "\n\n" + overlap_note(pairs)
 
 
+def playout_table(name: str) -> str:
+    """Cuts 0 and 3-5 on three links, acting on arrival and as planned (the playout buffer)."""
+    rows = read_rows(name)
+    if not rows:
+        return f"({name}: not run)"
+    body, pairs = [], []
+    for link in CUT_LINKS:
+        short = link.removesuffix(" order fifo")
+        for act_at in ("arrival", "planned"):
+            cuts = [
+                select(
+                    rows, placement__architecture=str(k), control__act_at=act_at, links__controller_robot=link
+                )
+                for k in (0, 3, 4, 5)
+            ]
+            body.append([f"{short}, {act_at}"] + [cell(c) for c in cuts])
+        robot = select(
+            rows, placement__architecture="0", control__act_at="arrival", links__controller_robot=link
+        )
+        for k in (3, 5):
+            planned, arrival = (
+                select(rows, placement__architecture=str(k), control__act_at=a, links__controller_robot=link)
+                for a in ("planned", "arrival")
+            )
+            pairs.append((f"{short}, cut {k}: planned − arrival", planned, arrival))
+            pairs.append((f"{short}, cut {k} planned − cut 0", planned, robot))
+    header = ["link, control.act_at", "0 (robot)", "3", "4", "5 (controller)"]
+    differences = "\n".join(f"- {label}: {paired_difference(a, b)}" for label, a, b in pairs)
+    return table(header, body) + "\n\nPaired differences of the deviation RMS (mm, 95% CI):\n\n" + differences
+
+
 def strategies_table(name: str, stream: str, key: str) -> str:
     """One stream's send strategies, both architectures: its age figures beside deviation and progress."""
     rows = read_rows(name)
@@ -396,6 +449,8 @@ def tables(names: set[str]) -> None:
         ("c-traces-square", lambda: traces_table("c-traces-square")),
         ("c-traces-figure8", lambda: traces_table("c-traces-figure8")),
         ("cuts-square", cuts_table),
+        ("playout-square", lambda: playout_table("playout-square")),
+        ("playout-figure8", lambda: playout_table("playout-figure8")),
         ("strategies-stage", lambda: strategies_table("strategies-stage", "stage", "sender.strategy")),
         (
             "strategies-status",

@@ -49,6 +49,9 @@ SCENARIOS = {
     # The robot's status stream with the optimiser, over a queueing reverse link: the
     # robot sends on its own schedule and the controller echoes it (StatusEcho).
     "status_optimal": ["links.robot_controller=service exp 4ms limit 5", "status_sender.strategy=optimal"],
+    # The playout buffer: at cuts 3-5 the robot holds each stage until its planned time (cuts 0-2
+    # do not change: their figures are the jittery_fifo ones, but for the robot's clock sync).
+    "jittery_fifo_planned": [JITTERY_FIFO, "control.act_at=planned"],
 }
 CASES = [(scenario, cut) for scenario in SCENARIOS for cut in range(6)]
 # Wall-clock figures are the only ones that are not a function of the seed.
