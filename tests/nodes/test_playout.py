@@ -148,7 +148,7 @@ def test_the_delay_quantile_is_of_the_newest_samples():
 def test_the_controller_plans_for_the_quantile_of_the_echoed_delays():
     """Each echo of a stage message is a one-way delay (the robot's receive time, in the
     controller's clock, minus its sending); with act_at = planned the controller's predicted
-    delay is their 0.95 quantile, and a pending command is assumed to act when it was planned."""
+    delay is their `control.plan_delay_quantile` (here the median), and a pending command is assumed to act when it was planned."""
     controller = controller_node(planned(5, "control.plan_delay_quantile=0.5"), 0)
     clock = controller.peer_clocks["robot"]
     clock.add_sample(0, robot_at(2 * MS), robot_at(2 * MS), 4 * MS)  # offset exactly ROBOT_OFF_NS

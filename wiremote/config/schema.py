@@ -416,11 +416,12 @@ SCHEMA: dict[str, Key] = {
         "delay, and cut 5 sends planned_wheel_command)",
     ),
     "control.plan_delay_quantile": Key(
-        0.95,
+        0.8,
         number(0, 1),
         "with control.act_at = planned: the quantile of the measured one-way delays of the stage "
         f"stream (the newest {PLAN_DELAY_SAMPLES}) that the controller plans for; the stages slower than it "
-        "act on arrival",
+        "act on arrival. Higher suits sharp turns under moderate jitter, lower a smooth path or a "
+        "heavy-tailed link (EXPERIMENTS.md, 'The playout buffer')",
     ),
     "camera.fps": Key(30.0, number(0.1, 1000), "camera frame rate (frames/s)"),
     "camera.position_noise_mm": Key(0.5, number(0, 1000), "sd of each measured coordinate (mm)"),
