@@ -166,3 +166,12 @@ def test_the_controller_plans_for_the_quantile_of_the_echoed_delays():
     assert (
         controller.predicted_delay_ns == 5 * MS
     )  # the median of 3, 5, 7, 9: the smallest with half at or below
+
+
+def test_a_restarted_controllers_held_plans_are_dropped():
+    """Held stages were planned in the clock of a controller process that is gone: a restart
+    (a new epoch, which the endpoint reports) drops them, and the wheels hold meanwhile."""
+    robot = synced_robot(planned())
+    robot.handle_message("controller", command(0, 5, 33), robot_at(7 * MS))
+    robot.peer_restarted("controller", robot_at(8 * MS))
+    assert ticks_until(robot, 40) == [(10, STOP), (20, STOP), (30, STOP), (40, STOP)]

@@ -269,6 +269,7 @@ class RobotNode(Node):
         super().peer_restarted(peer, now_ns)
         if peer == "controller":
             self._newest_stage_sent_ns = None
+            self._held.clear()  # planned in the clock of a process that is gone: the new one plans anew
 
     def handle_timer(self, now_ns: int) -> None:
         """Send due sync requests; tick if due (steps k+1..5, the watchdog, the status)."""
