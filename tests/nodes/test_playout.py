@@ -148,7 +148,7 @@ def test_the_delay_quantile_is_of_the_newest_samples():
 def test_the_controller_plans_for_the_quantile_of_the_echoed_delays():
     """Each echo of a stage message is a one-way delay (the robot's receive time, in the
     controller's clock, minus its sending); with act_at = planned the controller's predicted
-    delay is their `control.plan_delay_quantile` (here the median), and a pending command is assumed to act when it was planned."""
+    delay is their `control.plan_delay_quantile` (here the median)."""
     controller = controller_node(planned(5, "control.plan_delay_quantile=0.5"), 0)
     clock = controller.peer_clocks["robot"]
     clock.add_sample(0, robot_at(2 * MS), robot_at(2 * MS), 4 * MS)  # offset exactly ROBOT_OFF_NS
@@ -175,3 +175,16 @@ def test_a_restarted_controllers_held_plans_are_dropped():
     robot.handle_message("controller", command(0, 5, 33), robot_at(7 * MS))
     robot.peer_restarted("controller", robot_at(8 * MS))
     assert ticks_until(robot, 40) == [(10, STOP), (20, STOP), (30, STOP), (40, STOP)]
+
+
+def test_each_release_is_recorded_with_how_long_it_was_held_and_how_far_from_its_plan():
+    robot = synced_robot(planned())
+    robot.handle_message("controller", command(0, 5, 33), robot_at(7 * MS))  # in time: held 23 ms
+    ticks_until(robot, 30)
+    robot.handle_message("controller", command(1, 30, 35), robot_at(38 * MS))  # after its time
+    ticks_until(robot, 40)
+    played = [e for e in robot.take_events() if type(e) is ev.StagePlayed]
+    assert played == [
+        ev.StagePlayed(robot_at(30 * MS), 0, 23 * MS, -3 * MS),
+        ev.StagePlayed(robot_at(40 * MS), 1, 2 * MS, 5 * MS),
+    ]

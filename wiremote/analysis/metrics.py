@@ -202,6 +202,22 @@ def robot_summary(robot_events: list) -> dict:
     }
 
 
+def playout_summary(act_at: str, events: list) -> dict:
+    """The playout buffer (control.act_at = planned): the stage messages it released, how many
+    came after the time they were planned for, how long they were held and how far from that
+    time they left (ms, the robot's clock). Acting on arrival, the setting alone."""
+    if act_at != "planned":
+        return {"act_at": act_at}
+    played = [e for e in events if type(e) is ev.StagePlayed]
+    return {
+        "act_at": act_at,
+        "released": len(played),
+        "late": sum(1 for e in played if e.late_ns > e.held_ns),
+        "held_ms": _quantiles([e.held_ns for e in played], 1e-6),
+        "from_plan_ms": _quantiles([e.late_ns for e in played], 1e-6),
+    }
+
+
 def commanded_summary(robot_events: list) -> dict:
     """Whether the robot ever moved, and how long it went without fresh commands.
 

@@ -104,6 +104,7 @@ def summarise(run: RunData) -> dict:
         "senders": senders,
         "streams": streams,
         "robot": m.robot_summary(_windowed(run, "robot", ev.Tick) + _windowed(run, "robot", ev.Watchdog)),
+        "playout": m.playout_summary(c["control.act_at"], _windowed(run, "robot", ev.StagePlayed)),
         "sensing": m.sensing_summary(
             sensing_node,
             c["control.max_observation_age_ms"],
@@ -156,6 +157,14 @@ def format_table(summary: dict) -> str:
         sensing_line(summary.get("sensing")),
         commanded_line(summary["robot"]),
     ]
+    playout = summary.get("playout") or {}
+    if playout.get("act_at") == "planned":
+        held, off = playout["held_ms"], playout["from_plan_ms"]
+        lines.append(
+            f"playout buffer     {playout['released']} released, {playout['late']} came after their "
+            f"planned time; held p50 {f(held['p50'])} p99 {f(held['p99'])} ms, from the plan "
+            f"p50 {f(off['p50'])} p99 {f(off['p99'])} ms"
+        )
     for name, st in summary.get("streams", {}).items():
         in_flight = f", {st['in_flight']} in flight" if st.get("in_flight") else ""
         lines.append(

@@ -16,6 +16,7 @@ __all__ = [
     "Rejected",
     "SensingWatchdog",
     "SlipLearned",
+    "StagePlayed",
     "StageSent",
     "StreamDelay",
     "Tick",
@@ -65,6 +66,19 @@ class StageSent(NamedTuple):
     t_ns: int
     seq: int
     cut: int
+
+
+class StagePlayed(NamedTuple):
+    """Robot, control.act_at = planned: a held stage message left the playout buffer at this
+    tick (acted on, or superseded by a newer one due at the same tick). held: now − its
+    arrival; late: now − the time it was planned for, the robot's clock (within half a tick of
+    0 if it came in time; late > held: it came after that time; before the controller's clock
+    is known, or when the plan was beyond the command timeout, the time is its arrival)."""
+
+    t_ns: int
+    seq: int
+    held_ns: int
+    late_ns: int
 
 
 class StreamDelay(NamedTuple):
@@ -136,6 +150,7 @@ Event: TypeAlias = (
     | Watchdog
     | SensingWatchdog
     | StageSent
+    | StagePlayed
     | StreamDelay
     | ObservationUsed
     | SlipLearned

@@ -212,6 +212,7 @@ class RobotNode(Node):
         held = self._held
         while held:
             came_ns, message = held[0]
+            due_ns = came_ns
             if clock.synced:
                 due_ns = min(
                     clock.to_local(cast(CarriesPrediction, message).act_ns), came_ns + self.timeout_ns
@@ -219,6 +220,7 @@ class RobotNode(Node):
                 if due_ns - half_tick > now_ns:
                     return
             held.popleft()
+            self._events.append(ev.StagePlayed(now_ns, message.seq, now_ns - came_ns, now_ns - due_ns))
             self._take_stage(message)
 
     def _take_observation(self, message: StageMessage, now_ns: int) -> bool:
