@@ -439,7 +439,7 @@ def format_summary(stats: dict[str, Any]) -> str:
         text = (
             f"  {name}: received {s['received']}, sent {s['sent']}, dropped {dropped}, "
             f"duplicated {s['duplicated']}, reordered {s['reordered']}, "
-            f"corrupted {s['corrupted']}, queued {s['queue_depth']}"
+            f"corrupted {s['corrupted']}, late {s['late']}, queued {s['queue_depth']}"
         )
         if delay["p50"] is not None:
             text += (

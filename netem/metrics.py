@@ -7,7 +7,8 @@ Prometheus conventions: base units (seconds), `_total` counters, a histogram in 
     wiremote_proxy_received_datagrams_total{proxy,direction}
     wiremote_proxy_datagrams_total{proxy,direction,outcome}
         outcome: forwarded (copies sent, duplicates included), duplicated, corrupted,
-        reordered, and each drop reason: lost (the profile's loss), dropped_limit (queue
+        reordered, late (sent more than netem.proxy.LATE_BOUND_MS, 1 ms, after its due time:
+        the proxy fell behind), and each drop reason: lost (the profile's loss), dropped_limit (queue
         limit), socket_overflow (dropped by the kernel at the proxy's full receive
         queue, before the proxy could read them), and dropped_<reason> for the others
         (oversize, send_buffer_full, send_error, upstream_unreachable, ...). They are not exclusive: a
@@ -115,6 +116,7 @@ def proxy_families(stats_by_name: Mapping[str, dict[str, Any]]) -> Iterator[Any]
                 ("duplicated", s["duplicated"]),
                 ("corrupted", s["corrupted"]),
                 ("reordered", s["reordered"]),
+                ("late", s["late"]),
             ):
                 outcomes.add_metric([*key, outcome], value)
             for reason, value in sorted(s["dropped"].items()):

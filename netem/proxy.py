@@ -108,6 +108,11 @@ SOCKET_BUFFER_BYTES = 16 << 20
 DELAY_BIN_EDGES_MS = (0.0, *DELAY_BOUNDS_MS)
 # Percentiles are computed over the most recent samples only, to bound memory.
 RECENT_SAMPLES = 1 << 16
+# A copy sent more than this after its due time counts as `late`: the proxy fell behind (a CPU
+# taken by other work, a stalled host, a full socket), beyond the send path's own jitter (tens of
+# µs) by far. /stats and the metrics count them, so that a soak beside other work says when the
+# emulator's delays did not hold.
+LATE_BOUND_MS = 1.0
 EMPTY_PROFILE = parse_profile("")
 # Datagrams read per wake-up of a socket's read callback before other sockets are read.
 READ_BATCH = 256
@@ -355,6 +360,7 @@ class DirectionStats:
         self._samples = 0
         self._max_lateness_ms = 0.0
         self._min_lateness_ms: float | None = None  # how early a copy crossed, when negative
+        self.late = 0  # copies sent more than LATE_BOUND_MS after their due time
         self._highest_sent_seq = -1
 
     def record_sent(self, arrival_seq: int, delay_ms: float, lateness_ms: float) -> None:
@@ -371,6 +377,8 @@ class DirectionStats:
         self.delay_sum_ms += delay_ms
         if lateness_ms > self._max_lateness_ms:
             self._max_lateness_ms = lateness_ms
+        if lateness_ms > LATE_BOUND_MS:
+            self.late += 1
         least = self._min_lateness_ms
         if least is None or lateness_ms < least:
             self._min_lateness_ms = lateness_ms
@@ -399,6 +407,7 @@ class DirectionStats:
                 "delay_sum_ms": self.delay_sum_ms,
                 "max_lateness_ms": self._max_lateness_ms,
                 "min_lateness_ms": self._min_lateness_ms,
+                "late": self.late,
             }
         out["delay_ms"] = _percentiles(np.array(delays))
         out["lateness_ms"] = _percentiles(np.array(lateness))

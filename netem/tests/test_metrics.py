@@ -63,7 +63,13 @@ def test_metrics_during_a_run_and_equal_to_stats_at_the_end():
     for direction in ("up", "down"):
         s = stats[direction]
         assert value("wiremote_proxy_received_datagrams_total", direction=direction) == s["received"]
-        for outcome, key in (("forwarded", "sent"), ("duplicated", "duplicated"), ("corrupted", "corrupted")):
+        outcomes = (
+            ("forwarded", "sent"),
+            ("duplicated", "duplicated"),
+            ("corrupted", "corrupted"),
+            ("late", "late"),
+        )
+        for outcome, key in outcomes:
             assert (
                 value("wiremote_proxy_datagrams_total", ("outcome", outcome), direction=direction) == s[key]
             )
