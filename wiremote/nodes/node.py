@@ -57,9 +57,11 @@ MAX_ECHOES_PER_STATUS: Final = 16
 # interval (1 ms, config sync.*_interval_ms), a bound on memory, never reached otherwise.
 MAX_PENDING_SYNC: Final = 2048
 # The one-way delays of the stage stream a planned act time is taken from (control.act_at =
-# planned): the newest 256, 2.6 s at the default 10 ms period, long enough for a 0.8 (or 0.95) quantile
-# to rest on a dozen samples above it, short enough to follow a link that changes.
-PLAN_DELAY_SAMPLES: Final = 256
+# planned): the newest 1024, 10 s at the default 10 ms period. Over 256 a 0.9-0.99 quantile of a
+# heavy-tailed link rested on a handful of tail samples and jumped as each came and went, and
+# some runs lost the path (EXPERIMENTS.md, "The playout buffer"); a link that changes is
+# followed within a few seconds all the same.
+PLAN_DELAY_SAMPLES: Final = 1024
 
 
 @dataclass(frozen=True)
