@@ -149,6 +149,27 @@ SWEEPS = {
             (),
             10,
         ),
+        # The playout buffer under the measured delays of (c): the two architectures only.
+        Sweep(
+            "playout-traces-square",
+            (
+                "placement.architecture=0,5",
+                "control.act_at=arrival,planned",
+                f"links.controller_robot={toml_list(TRACE_LINKS)}",
+            ),
+            tuple(SQUARE),
+            10,
+        ),
+        Sweep(
+            "playout-traces-figure8",
+            (
+                "placement.architecture=0,5",
+                "control.act_at=arrival,planned",
+                f"links.controller_robot={toml_list(TRACE_LINKS)}",
+            ),
+            (),
+            10,
+        ),
         # Send strategies on a capacity-limited wireless link, each stream in turn, both architectures.
         Sweep(
             "strategies-stage",
@@ -370,33 +391,40 @@ def cuts_table() -> str:
     return table(header, body) + "\n\n" + overlap_note(pairs)
 
 
-def playout_table(name: str) -> str:
-    """Cuts 0 and 3-5 on three links, acting on arrival and as planned (the playout buffer)."""
+def playout_table(
+    name: str,
+    links: list[str] = CUT_LINKS,
+    link_names: list[str] | None = None,
+    cuts: tuple[int, ...] = (0, 3, 4, 5),
+) -> str:
+    """Cut 0 and the controller-side cuts per link, acting on arrival and as planned (the playout buffer)."""
     rows = read_rows(name)
     if not rows:
         return f"({name}: not run)"
     body, pairs = [], []
-    for link in CUT_LINKS:
-        short = link.removesuffix(" order fifo")
+    for link, short in zip(
+        links, link_names or [link.removesuffix(" order fifo") for link in links], strict=True
+    ):
         for act_at in ("arrival", "planned"):
-            cuts = [
+            cells = [
                 select(
                     rows, placement__architecture=str(k), control__act_at=act_at, links__controller_robot=link
                 )
-                for k in (0, 3, 4, 5)
+                for k in cuts
             ]
-            body.append([f"{short}, {act_at}"] + [cell(c) for c in cuts])
+            body.append([f"{short}, {act_at}"] + [cell(c) for c in cells])
         robot = select(
             rows, placement__architecture="0", control__act_at="arrival", links__controller_robot=link
         )
-        for k in (3, 5):
+        for k in sorted({cuts[1], cuts[-1]}):
             planned, arrival = (
                 select(rows, placement__architecture=str(k), control__act_at=a, links__controller_robot=link)
                 for a in ("planned", "arrival")
             )
             pairs.append((f"{short}, cut {k}: planned − arrival", planned, arrival))
             pairs.append((f"{short}, cut {k} planned − cut 0", planned, robot))
-    header = ["link, control.act_at", "0 (robot)", "3", "4", "5 (controller)"]
+    names = {0: "0 (robot)", 5: "5 (controller)"}
+    header = ["link, control.act_at", *(names.get(k, str(k)) for k in cuts)]
     differences = "\n".join(f"- {label}: {paired_difference(a, b)}" for label, a, b in pairs)
     return table(header, body) + "\n\nPaired differences of the deviation RMS (mm, 95% CI):\n\n" + differences
 
@@ -451,6 +479,14 @@ def tables(names: set[str]) -> None:
         ("cuts-square", cuts_table),
         ("playout-square", lambda: playout_table("playout-square")),
         ("playout-figure8", lambda: playout_table("playout-figure8")),
+        (
+            "playout-traces-square",
+            lambda: playout_table("playout-traces-square", TRACE_LINKS, TRACE_NAMES, (0, 5)),
+        ),
+        (
+            "playout-traces-figure8",
+            lambda: playout_table("playout-traces-figure8", TRACE_LINKS, TRACE_NAMES, (0, 5)),
+        ),
         ("strategies-stage", lambda: strategies_table("strategies-stage", "stage", "sender.strategy")),
         (
             "strategies-status",
