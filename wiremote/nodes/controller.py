@@ -168,8 +168,7 @@ class ControllerNode(Node):
                     one_way_ns = clock.to_local(received_ns) - sent
                     self.strategy.on_echo(echo_seq, one_way_ns, now_ns)
                     if self._plans:
-                        self._stage_delays.add(one_way_ns)
-                        self.predicted_delay_ns = self._stage_delays.value_ns()  # type: ignore[assignment]
+                        self.predicted_delay_ns = self._stage_delays.add(one_way_ns)
         if not synced:
             return
         if self._stream_due_ns is not None and status.echo_seqs:

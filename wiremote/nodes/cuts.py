@@ -177,12 +177,13 @@ class Placement:
         """'controller', 'robot' or a cut index 0..5 (an int or its digits)."""
         if isinstance(value, str) and value in ARCHITECTURES:
             return cls(ARCHITECTURES[value], act_at)
-        if act_at not in ACT_AT:
-            return cls(0, act_at)  # raises, naming act_at
         try:
-            return cls(int(value), act_at)
+            cut = int(value)
         except (TypeError, ValueError):
-            raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}") from None
+            cut = -1
+        if not 0 <= cut <= 5:
+            raise ValueError(f"expected 'controller', 'robot' or a cut index 0..5, got {value!r}")
+        return cls(cut, act_at)
 
     @property
     def name(self) -> str:

@@ -119,18 +119,20 @@ class DelayQuantile:
         self._arrived: deque[int] = deque()
         self._sorted: list[int] = []
 
-    def add(self, delay_ns: int) -> None:
-        """One more delay, ns; the oldest leaves beyond `samples`."""
+    def add(self, delay_ns: int) -> int:
+        """One more delay, ns (the oldest leaves beyond `samples`); the quantile with it."""
         self._arrived.append(delay_ns)
         bisect.insort(self._sorted, delay_ns)
         if len(self._arrived) > self.samples:
             del self._sorted[bisect.bisect_left(self._sorted, self._arrived.popleft())]
+        return self._at_quantile()
 
     def value_ns(self) -> int | None:
         """The quantile, ns; None before the first delay."""
+        return self._at_quantile() if self._sorted else None
+
+    def _at_quantile(self) -> int:
         n = len(self._sorted)
-        if n == 0:
-            return None
         return self._sorted[min(n - 1, max(0, math.ceil(self.quantile * n) - 1))]
 
 

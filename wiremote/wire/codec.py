@@ -382,10 +382,6 @@ def encode_body(sender: str, epoch: int, message: Message) -> bytes:
     stream = STREAM_OF.get(type(message))
     if stream is None:
         raise TypeError(f"not a wire message: {type(message).__name__}")
-    return _encode_body(sender, epoch, stream, message)
-
-
-def _encode_body(sender: str, epoch: int, stream: str, message: Message) -> bytes:
     return _BODY_ENCODERS[stream](sender, epoch, message)
 
 
@@ -558,12 +554,12 @@ class Codec:
         self.name = name
         self.epoch = epoch
         self.clocks: Mapping[str, PeerClockView] = clocks if clocks is not None else {}
-        self.lifespan_ns = dict(LIFESPAN_NS) | dict(lifespan_ns or {})
-        self.lead_ns = {stream: min(LEAD_NS[stream], life) for stream, life in self.lifespan_ns.items()}
-        # Per stream, what the age checks read: (lifespan, lead bound, judged by the clock estimate).
+        # Per stream, what the age checks read: (lifespan, lead bound, judged by the clock
+        # estimate); the lead bound is at most the lifespan.
+        lifespans = LIFESPAN_NS | dict(lifespan_ns or {})
         self._bounds = {
-            stream: (life, self.lead_ns[stream], stream not in UNCLOCKED_STREAMS)
-            for stream, life in self.lifespan_ns.items()
+            stream: (life, min(LEAD_NS[stream], life), stream not in UNCLOCKED_STREAMS)
+            for stream, life in lifespans.items()
         }
         block = (hashlib.sha256(key).digest() if len(key) > _SHA256_BLOCK else key).ljust(
             _SHA256_BLOCK, b"\0"
@@ -594,7 +590,7 @@ class Codec:
     def seal(self, message: Message) -> tuple[bytes, Parsed]:
         """The datagram for `message` (as `encode`) and what it parses to at a receiver."""
         body, parsed = self.seal_body(message)
-        return body + self._mac(body), parsed
+        return self.sign(body), parsed
 
     def seal_body(self, message: Message) -> tuple[bytes, Parsed]:
         """As `seal`, but the datagram's body only: `sign` appends its MAC (MAC_BYTES long).

@@ -114,16 +114,13 @@ class Endpoint:
     def datagrams_to_send(self) -> Sequence[tuple[str, bytes, Parsed]]:
         """What the node sent since the last call: (peer, its datagram, what that carries:
         sender, epoch, stream, message)."""
-        outgoing = self.node.take_outgoing()
-        if not outgoing:  # most calls: the simulator asks after every input
-            return ()
-        seal = self.codec.seal
-        return [(peer, *seal(message)) for peer, message in outgoing]
+        sign = self.codec.sign
+        return [(peer, sign(body), parsed) for peer, body, parsed in self.bodies_to_send()]
 
     def bodies_to_send(self) -> Sequence[tuple[str, bytes, Parsed]]:
         """As datagrams_to_send, each datagram's body without its MAC (Codec.sign appends it)."""
         outgoing = self.node.take_outgoing()
-        if not outgoing:
+        if not outgoing:  # most calls: the simulator asks after every input
             return ()
         seal_body = self.codec.seal_body
         return [(peer, *seal_body(message)) for peer, message in outgoing]
